@@ -1,0 +1,16 @@
+//! Building blocks that candle does not provide, each differentiable on the CPU.
+
+pub mod activation;
+pub mod bilinear;
+pub mod conv2d;
+pub mod conv3d;
+pub mod linear;
+pub mod norm;
+pub mod rotate;
+pub mod trilinear;
+
+pub use activation::leaky_relu;
+pub use conv2d::EqualConv2d;
+pub use conv3d::EqualConv3d;
+pub use linear::EqualLinear;
+pub use norm::AdaIn;

@@ -1,0 +1,12 @@
+//! # ssv-core
+//!
+//! The networks of *Self-Supervised Viewpoint Learning From Image Collections* (Mustikovela et
+//! al., CVPR 2020) in candle: the viewpoint network V (supplementary Table 4), the
+//! viewpoint-aware synthesis network S (supplementary Table 5), the layers they are built from,
+//! the viewpoint encoding of Sec. 3, rotations, and the safetensors checkpoint format.
+
+pub mod layers;
+pub mod rotation;
+pub mod viewpoint;
+
+pub use viewpoint::Viewpoint;
