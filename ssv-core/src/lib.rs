@@ -10,3 +10,16 @@ pub mod rotation;
 pub mod viewpoint;
 
 pub use viewpoint::Viewpoint;
+pub mod config;
+pub mod synthesis;
+pub mod vpnet;
+
+pub use config::{ModelConfig, SConfig, VConfig};
+pub use synthesis::SynthesisNet;
+pub use vpnet::{VOutput, ViewpointNet};
+pub mod calibration;
+pub mod checkpoint;
+pub mod shapes;
+
+pub use calibration::Calibration;
+pub use checkpoint::{Checkpoint, CheckpointError};

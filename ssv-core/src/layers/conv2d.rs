@@ -21,11 +21,29 @@ pub struct EqualConv2d {
 }
 
 impl EqualConv2d {
-    pub fn new(in_c: usize, out_c: usize, kernel: usize, padding: usize, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints((out_c, in_c, kernel, kernel), "weight", Init::Randn { mean: 0., stdev: 1. })?;
+    pub fn new(
+        in_c: usize,
+        out_c: usize,
+        kernel: usize,
+        padding: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (out_c, in_c, kernel, kernel),
+            "weight",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
         let bias = vb.get_with_hints(out_c, "bias", Init::Const(0.))?;
         let scale = (2.0 / (in_c * kernel * kernel) as f64).sqrt();
-        Ok(Self { weight, bias, scale, padding })
+        Ok(Self {
+            weight,
+            bias,
+            scale,
+            padding,
+        })
     }
 }
 

@@ -18,10 +18,26 @@ impl EqualLinear {
     }
 
     /// As [`EqualLinear::new`] with a chosen bias initialisation (AdaIN starts at gamma = 1).
-    pub fn new_with_bias(in_dim: usize, out_dim: usize, bias_init: Init, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0., stdev: 1. })?;
+    pub fn new_with_bias(
+        in_dim: usize,
+        out_dim: usize,
+        bias_init: Init,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (out_dim, in_dim),
+            "weight",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
         let bias = vb.get_with_hints(out_dim, "bias", bias_init)?;
-        Ok(Self { weight, bias, scale: (2.0 / in_dim as f64).sqrt() })
+        Ok(Self {
+            weight,
+            bias,
+            scale: (2.0 / in_dim as f64).sqrt(),
+        })
     }
 }
 

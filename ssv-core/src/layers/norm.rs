@@ -16,7 +16,9 @@ pub fn instance_norm(xs: &Tensor) -> Result<Tensor> {
     let mean = flat.mean_keepdim(D::Minus1)?;
     let centered = flat.broadcast_sub(&mean)?;
     let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
-    centered.broadcast_div(&(var + EPS)?.sqrt()?)?.reshape(xs.shape())
+    centered
+        .broadcast_div(&(var + EPS)?.sqrt()?)?
+        .reshape(xs.shape())
 }
 
 /// PixelNorm: `z / sqrt(mean(z^2) + 1e-8)` along the feature axis of (B, N).
@@ -35,7 +37,9 @@ pub fn minibatch_stddev(xs: &Tensor, per_sample: bool) -> Result<Tensor> {
         let mean = xs.mean_keepdim(0)?;
         let var = xs.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?;
         let s = (var + 1e-8)?.sqrt()?.mean_all()?;
-        s.reshape((1, 1, 1, 1))?.broadcast_as((b, 1, h, w))?.contiguous()?
+        s.reshape((1, 1, 1, 1))?
+            .broadcast_as((b, 1, h, w))?
+            .contiguous()?
     };
     Tensor::cat(&[xs, &std], 1)
 }
@@ -54,7 +58,12 @@ impl AdaIn {
         let mut init = vec![1f32; channels];
         init.extend(std::iter::repeat(0f32).take(channels));
         let _ = init;
-        let style = EqualLinear::new_with_bias(style_dim, 2 * channels, candle_nn::Init::Const(0.), vb.pp("style"))?;
+        let style = EqualLinear::new_with_bias(
+            style_dim,
+            2 * channels,
+            candle_nn::Init::Const(0.),
+            vb.pp("style"),
+        )?;
         Ok(Self { style, channels })
     }
 
@@ -65,6 +74,8 @@ impl AdaIn {
         shape.extend(std::iter::repeat(1).take(xs.rank() - 2));
         let gamma = (gb.narrow(1, 0, c)? + 1.0)?.reshape(shape.clone())?;
         let beta = gb.narrow(1, c, c)?.reshape(shape)?;
-        instance_norm(xs)?.broadcast_mul(&gamma)?.broadcast_add(&beta)
+        instance_norm(xs)?
+            .broadcast_mul(&gamma)?
+            .broadcast_add(&beta)
     }
 }

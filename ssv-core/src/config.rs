@@ -1,0 +1,243 @@
+//! Network sizes (supplementary Tables 4 and 5) and the named presets.
+//!
+//! Every size lives here, so a checkpoint's metadata (the whole [`ModelConfig`] as JSON) is
+//! enough to rebuild its networks.
+
+use serde::{Deserialize, Serialize};
+
+/// Sizes of the viewpoint network V (supplementary Table 4, SPEC section 4).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct VConfig {
+    /// Input side in pixels; `resolution / 2^blocks.len()` must be 4.
+    pub resolution: usize,
+    /// Output channels of the 1x1 `from_rgb` stem.
+    pub stem_channels: usize,
+    /// Output channels of each [conv3x3, IN, LReLU] x 2 block; block `i` runs at
+    /// `resolution / 2^i` and is followed by a x0.5 downsample.
+    pub block_channels: Vec<usize>,
+    /// Channels of the final 4x4 block and of the backbone's output vector.
+    pub final_channels: usize,
+    /// Hidden width of each angle head.
+    pub head_channels: usize,
+    /// Total style size predicted by V (both halves, z3 and z2).
+    pub style_dim: usize,
+    /// The released network's forward pass discards its first block's output and restarts
+    /// from a second 1x1 stem (`stem_skip`, 3 -> `block_channels[0]`) applied to the input
+    /// (SPEC section 4). The first block's tensors are still part of the checkpoint.
+    #[serde(default)]
+    pub skip_first_block: bool,
+}
+
+/// Sizes of the synthesis network S (supplementary Table 5, SPEC section 4).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SConfig {
+    /// Size of each style half (z3 and z2); the style code is `2 * style_half`.
+    pub style_half: usize,
+    /// Depth of the shared mapping MLP.
+    pub mapping_layers: usize,
+    /// Channels of each styled 3D block, the first at 4^3 on the learned constant (which has
+    /// `blocks3d[0]` channels), each next one after a trilinear x2 upsampling.
+    pub blocks3d: Vec<usize>,
+    /// Unstyled 3D convs after the rotation.
+    pub post_rotation: Vec<usize>,
+    /// Channels of the projection unit (1x1 conv + PReLU on depth folded into channels).
+    pub projection_channels: usize,
+    /// Channels of each styled 2D block, the first at the volume's resolution, each next one
+    /// after a bilinear x2 upsampling.
+    pub blocks2d: Vec<usize>,
+}
+
+impl SConfig {
+    /// Side of the 3D feature volume that is rotated.
+    pub fn volume_size(&self) -> usize {
+        4 << (self.blocks3d.len() - 1)
+    }
+
+    /// Side of the synthesized images.
+    pub fn resolution(&self) -> usize {
+        self.volume_size() << (self.blocks2d.len() - 1)
+    }
+
+    pub fn style_dim(&self) -> usize {
+        2 * self.style_half
+    }
+}
+
+/// Both networks of one model; `s` is absent for a checkpoint that holds V alone.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Preset name this config came from (informational; the sizes are authoritative).
+    pub preset: String,
+    pub v: VConfig,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub s: Option<SConfig>,
+}
+
+/// The named presets.
+pub const PRESETS: [&str; 5] = ["paper", "paper-car", "official", "small", "tiny"];
+
+impl ModelConfig {
+    /// Looks a preset up by name.
+    pub fn preset(name: &str) -> Option<Self> {
+        Some(match name {
+            "paper" => Self::paper(64),
+            "paper-car" => Self {
+                preset: name.into(),
+                ..Self::paper(100)
+            },
+            "official" => {
+                let mut cfg = Self::paper(64);
+                cfg.preset = name.into();
+                cfg.v.skip_first_block = true;
+                cfg
+            }
+            "small" => Self::small(),
+            "tiny" => Self::tiny(),
+            _ => return None,
+        })
+    }
+
+    /// Supplementary Tables 4 and 5 at 128 px with the released code's channel counts (SPEC
+    /// section 4); `style_half` is 64 for faces and 100 for the other categories.
+    pub fn paper(style_half: usize) -> Self {
+        Self {
+            preset: "paper".into(),
+            v: VConfig {
+                resolution: 128,
+                stem_channels: 128,
+                block_channels: vec![256, 512, 512, 512, 512],
+                final_channels: 512,
+                head_channels: 256,
+                style_dim: 2 * style_half,
+                skip_first_block: false,
+            },
+            s: Some(SConfig {
+                style_half,
+                mapping_layers: 8,
+                blocks3d: vec![512, 512, 256],
+                post_rotation: vec![128, 128, 64, 64],
+                projection_channels: 1024,
+                blocks2d: vec![512, 512, 256, 128],
+            }),
+        }
+    }
+
+    /// CPU real-time preset: the same structure at 64 px with 8-16x fewer channels
+    /// (V about 0.24 GMACs per image).
+    pub fn small() -> Self {
+        Self {
+            preset: "small".into(),
+            v: VConfig {
+                resolution: 64,
+                stem_channels: 32,
+                block_channels: vec![32, 64, 128, 256],
+                final_channels: 256,
+                head_channels: 128,
+                style_dim: 64,
+                skip_first_block: false,
+            },
+            s: Some(SConfig {
+                style_half: 32,
+                mapping_layers: 4,
+                blocks3d: vec![128, 128, 64],
+                post_rotation: vec![64, 64, 32, 32],
+                projection_channels: 256,
+                blocks2d: vec![128, 64, 32],
+            }),
+        }
+    }
+
+    /// For tests: 32 px, a handful of channels, an 8^3 volume; trains in seconds.
+    pub fn tiny() -> Self {
+        Self {
+            preset: "tiny".into(),
+            v: VConfig {
+                resolution: 32,
+                stem_channels: 8,
+                block_channels: vec![8, 16, 16],
+                final_channels: 16,
+                head_channels: 16,
+                style_dim: 16,
+                skip_first_block: false,
+            },
+            s: Some(SConfig {
+                style_half: 8,
+                mapping_layers: 2,
+                blocks3d: vec![16, 8],
+                post_rotation: vec![8, 8],
+                projection_channels: 32,
+                blocks2d: vec![16, 8, 8],
+            }),
+        }
+    }
+
+    /// Checks that the sizes describe buildable networks.
+    pub fn validate(&self) -> Result<(), String> {
+        let v = &self.v;
+        if v.block_channels.is_empty() {
+            return Err("v.block_channels is empty".into());
+        }
+        if v.resolution >> v.block_channels.len() != 4 || !v.resolution.is_power_of_two() {
+            return Err(format!(
+                "v.resolution {} with {} blocks does not end at 4x4 (need resolution = 4 * 2^blocks)",
+                v.resolution,
+                v.block_channels.len()
+            ));
+        }
+        let sizes = [
+            v.stem_channels,
+            v.final_channels,
+            v.head_channels,
+            v.style_dim,
+        ];
+        if sizes.contains(&0) || v.block_channels.contains(&0) {
+            return Err("v has a zero size".into());
+        }
+        if let Some(s) = &self.s {
+            if s.blocks3d.is_empty() || s.blocks2d.is_empty() || s.post_rotation.is_empty() {
+                return Err("s.blocks3d, s.post_rotation and s.blocks2d must be non-empty".into());
+            }
+            if s.style_dim() != v.style_dim {
+                return Err(format!(
+                    "S's style size {} differs from V's {}",
+                    s.style_dim(),
+                    v.style_dim
+                ));
+            }
+            if s.resolution() != v.resolution {
+                return Err(format!(
+                    "S synthesizes {} px images but V reads {} px",
+                    s.resolution(),
+                    v.resolution
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_round_trip_through_json() {
+        for name in PRESETS {
+            let cfg = ModelConfig::preset(name).unwrap();
+            cfg.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            let json = serde_json::to_string(&cfg).unwrap();
+            assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), cfg);
+        }
+        assert!(ModelConfig::preset("nope").is_none());
+    }
+
+    #[test]
+    fn validate_rejects_inconsistent_sizes() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.v.resolution = 64;
+        assert!(cfg.validate().is_err());
+        let mut cfg = ModelConfig::tiny();
+        cfg.v.style_dim = 10;
+        assert!(cfg.validate().unwrap_err().contains("style"));
+    }
+}

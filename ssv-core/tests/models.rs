@@ -1,0 +1,442 @@
+//! V and S built from presets: shapes, batch invariance, the released network's skipped block,
+//! and checkpoint round trips (names, shapes, dtypes, errors).
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, D};
+use candle_nn::{VarBuilder, VarMap};
+use ssv_core::checkpoint::{prefix, Checkpoint, CheckpointError, Origin};
+use ssv_core::{ModelConfig, SynthesisNet, ViewpointNet};
+
+fn random_checkpoint(cfg: &ModelConfig, with_s: bool) -> Checkpoint {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    ViewpointNet::new(&cfg.v, vb.pp(prefix::V)).unwrap();
+    if with_s {
+        SynthesisNet::new(cfg.s.as_ref().unwrap(), vb.pp(prefix::S)).unwrap();
+    }
+    let tensors = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    Checkpoint::new(cfg.clone(), tensors)
+}
+
+/// Deterministic pseudo-random values in [-1, 1) (candle's CPU RNG cannot be seeded).
+fn uniform(shape: &[usize], seed: u64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    let data: Vec<f32> = (0..n)
+        .map(|_| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+}
+
+fn images(b: usize, r: usize, seed: u64) -> Tensor {
+    uniform(&[b, 3, r, r], seed)
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(D::Minus1)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+#[test]
+fn tiny_v_outputs_have_the_documented_shapes() {
+    let cfg = ModelConfig::tiny();
+    let v = random_checkpoint(&cfg, false).viewpoint_net().unwrap();
+    let out = v.forward(&images(3, 32, 1)).unwrap();
+    assert_eq!(out.score.dims(), [3]);
+    assert_eq!(out.style.dims(), [3, cfg.v.style_dim]);
+    for head in [&out.heads.azimuth, &out.heads.elevation, &out.heads.tilt] {
+        assert_eq!(head.log_ccss.dims(), [3, 2]);
+        assert_eq!(head.sign_logits.dims(), [3, 4]);
+        // log-softmax: the two probabilities sum to one
+        let sum = head
+            .log_ccss
+            .exp()
+            .unwrap()
+            .sum(1)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(sum.iter().all(|s| (s - 1.0).abs() < 1e-5), "{sum:?}");
+    }
+    let err = v.forward(&images(1, 16, 1)).unwrap_err().to_string();
+    assert!(err.contains("(B, 3, 32, 32)"), "{err}");
+}
+
+#[test]
+fn prediction_is_batch_invariant_and_equals_training_graph_on_one_image() {
+    let cfg = ModelConfig::tiny();
+    let v = random_checkpoint(&cfg, false).viewpoint_net().unwrap();
+    let batch = images(4, 32, 2);
+    let together = v.predict(&batch).unwrap();
+    for i in 0..4 {
+        let one = batch.narrow(0, i, 1).unwrap();
+        let alone = v.predict(&one).unwrap();
+        let trained_graph = v.forward(&one).unwrap();
+        for (a, b) in [
+            (&alone.style, &together.style.narrow(0, i, 1).unwrap()),
+            (
+                &alone.heads.tilt.sign_logits,
+                &together.heads.tilt.sign_logits.narrow(0, i, 1).unwrap(),
+            ),
+            (
+                &alone.heads.azimuth.log_ccss,
+                &trained_graph.heads.azimuth.log_ccss,
+            ),
+            (&alone.score, &trained_graph.score),
+        ] {
+            assert!(
+                max_abs_diff(a, b) < 1e-5,
+                "image {i}: {}",
+                max_abs_diff(a, b)
+            );
+        }
+    }
+    // The training graph's stddev channel does see the batch.
+    let trained = v.forward(&batch).unwrap();
+    assert!(max_abs_diff(&trained.score, &together.score) > 1e-6);
+}
+
+/// The released network restarts from a second stem at full resolution; that must equal running
+/// the remaining blocks on the half-resolution image with that stem (conv1x1 and 2x2 average
+/// pooling commute), which a differently configured net computes independently.
+#[test]
+fn skipped_first_block_equals_the_shorter_network_on_the_pooled_image() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.v.skip_first_block = true;
+    cfg.s = None;
+    let full = random_checkpoint(&cfg, false);
+
+    let mut short_cfg = cfg.clone();
+    short_cfg.v.skip_first_block = false;
+    short_cfg.v.resolution /= 2;
+    short_cfg.v.stem_channels = cfg.v.block_channels[0];
+    short_cfg.v.block_channels.remove(0);
+    let mut short_tensors = HashMap::new();
+    for (name, t) in &full.tensors {
+        let renamed = if let Some(rest) = name.strip_prefix("v.stem_skip.") {
+            Some(format!("v.stem.{rest}"))
+        } else if let Some(rest) = name.strip_prefix("v.blocks.") {
+            let (idx, tail) = rest.split_once('.').unwrap();
+            let idx: usize = idx.parse().unwrap();
+            (idx > 0).then(|| format!("v.blocks.{}.{tail}", idx - 1))
+        } else if name.starts_with("v.stem.") {
+            None
+        } else {
+            Some(name.clone())
+        };
+        if let Some(n) = renamed {
+            short_tensors.insert(n, t.clone());
+        }
+    }
+    let short = Checkpoint::new(short_cfg, short_tensors);
+    assert!(
+        short.check().unwrap().is_empty(),
+        "{}",
+        short.check().unwrap()
+    );
+
+    let x = images(2, 32, 3);
+    let pooled = x.avg_pool2d(2).unwrap();
+    let a = full.viewpoint_net().unwrap().predict(&x).unwrap();
+    let b = short.viewpoint_net().unwrap().predict(&pooled).unwrap();
+    assert!(max_abs_diff(&a.style, &b.style) < 1e-4);
+    assert!(
+        max_abs_diff(
+            &a.heads.elevation.sign_logits,
+            &b.heads.elevation.sign_logits
+        ) < 1e-4
+    );
+    // and the skipped block really is skipped: changing its weights changes nothing
+    let mut perturbed = full.clone();
+    let w = perturbed.tensors["v.blocks.0.conv1.weight"].clone();
+    perturbed
+        .tensors
+        .insert("v.blocks.0.conv1.weight".into(), (w * 3.0).unwrap());
+    let c = perturbed.viewpoint_net().unwrap().predict(&x).unwrap();
+    assert_eq!(max_abs_diff(&a.style, &c.style), 0.0);
+}
+
+#[test]
+fn synthesis_renders_images_at_v_resolution_and_passes_gradients_to_the_rotation() {
+    let cfg = ModelConfig::tiny();
+    let ckpt = random_checkpoint(&cfg, true);
+    let s = ckpt.synthesis_net(prefix::S).unwrap();
+    let dev = Device::Cpu;
+    let angles = candle_core::Var::from_tensor(
+        &Tensor::new(&[[0.3f32, -0.2, 0.1], [1.0, 0.4, -0.5]], &dev).unwrap(),
+    )
+    .unwrap();
+    let rot = ssv_core::rotation::rotation_matrices(angles.as_tensor()).unwrap();
+    let style = uniform(&[2, cfg.v.style_dim], 9);
+    let img = s.forward(&rot, &style).unwrap();
+    assert_eq!(img.dims(), [2, 3, 32, 32]);
+    let grads = img.sqr().unwrap().mean_all().unwrap().backward().unwrap();
+    let g = grads
+        .get(angles.as_tensor())
+        .expect("gradient reaches the angles");
+    let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+    assert!(norm.is_finite() && norm > 0.0, "{norm}");
+}
+
+#[test]
+fn checkpoint_round_trips_with_config_and_calibration() {
+    let cfg = ModelConfig::tiny();
+    let mut ckpt = random_checkpoint(&cfg, true);
+    ckpt.calibration = Some(ssv_core::Calibration {
+        map: ssv_core::calibration::CalibrationMap::Linear {
+            azimuth: ssv_core::calibration::LinearMap {
+                slope: 1.5,
+                intercept_deg: 2.0,
+            },
+            elevation: ssv_core::calibration::LinearMap::IDENTITY,
+            tilt: ssv_core::calibration::LinearMap::IDENTITY,
+        },
+        images: vec!["x.png".into()],
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    ckpt.save(&path).unwrap();
+    let back = Checkpoint::load(&path, &Device::Cpu).unwrap();
+    assert_eq!(back.config, cfg);
+    assert_eq!(back.calibration, ckpt.calibration);
+    assert_eq!(back.origin, Origin::Ssv);
+    assert_eq!(back.tensors.len(), ckpt.tensors.len());
+    for (name, t) in &ckpt.tensors {
+        assert_eq!(max_abs_diff(t, &back.tensors[name]), 0.0, "{name}");
+    }
+    // no temporary file is left behind
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+}
+
+fn save_raw(
+    path: &std::path::Path,
+    tensors: Vec<(String, Tensor)>,
+    metadata: Option<HashMap<String, String>>,
+) {
+    std::fs::write(path, safetensors::serialize(tensors, metadata).unwrap()).unwrap();
+}
+
+#[test]
+fn loading_reports_missing_unexpected_and_misshaped_tensors_by_name() {
+    let cfg = ModelConfig::tiny();
+    let ckpt = random_checkpoint(&cfg, false);
+    let metadata = ckpt.metadata().unwrap();
+    let mut tensors: Vec<(String, Tensor)> = ckpt
+        .tensors
+        .iter()
+        .filter(|(k, _)| k.as_str() != "v.score.bias")
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    for (k, v) in tensors.iter_mut() {
+        if k == "v.final.conv2.weight" {
+            *v = Tensor::zeros((16, 16, 3, 3), DType::F32, &Device::Cpu).unwrap();
+        }
+    }
+    tensors.push((
+        "v.extra.weight".into(),
+        Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap(),
+    ));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.safetensors");
+    save_raw(&path, tensors, Some(metadata));
+    let err = Checkpoint::load(&path, &Device::Cpu).unwrap_err();
+    let CheckpointError::Mismatch { report, .. } = &err else {
+        panic!("{err}")
+    };
+    assert_eq!(report.missing, vec![("v.score.bias".to_string(), vec![1])]);
+    assert_eq!(
+        report.unexpected,
+        vec![("v.extra.weight".to_string(), vec![2])]
+    );
+    assert_eq!(
+        report.misshaped,
+        vec![(
+            "v.final.conv2.weight".to_string(),
+            vec![16, 16, 4, 4],
+            vec![16, 16, 3, 3]
+        )]
+    );
+    let msg = err.to_string();
+    assert!(
+        msg.contains("bad.safetensors") && msg.contains("missing    v.score.bias"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn half_precision_is_accepted_and_other_dtypes_are_refused() {
+    let cfg = ModelConfig::tiny();
+    let ckpt = random_checkpoint(&cfg, false);
+    let dir = tempfile::tempdir().unwrap();
+    for (dtype, ok) in [(DType::F16, true), (DType::BF16, true), (DType::F64, false)] {
+        let tensors = ckpt
+            .tensors
+            .iter()
+            .map(|(k, v)| (k.clone(), v.to_dtype(dtype).unwrap()))
+            .collect();
+        let path = dir.path().join(format!("{dtype:?}.safetensors"));
+        save_raw(&path, tensors, Some(ckpt.metadata().unwrap()));
+        match Checkpoint::load(&path, &Device::Cpu) {
+            Ok(back) => {
+                assert!(ok, "{dtype:?} should be refused");
+                let t = &back.tensors["v.stem.weight"];
+                assert_eq!(t.dtype(), DType::F32);
+                assert!(max_abs_diff(t, &ckpt.tensors["v.stem.weight"]) < 1e-2);
+            }
+            Err(e) => {
+                assert!(!ok, "{dtype:?}: {e}");
+                assert!(matches!(e, CheckpointError::DType { .. }), "{e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn truncated_garbage_and_metadata_less_files_give_clear_errors() {
+    let ckpt = random_checkpoint(&ModelConfig::tiny(), false);
+    let bytes = ckpt.to_bytes().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, Vec<u8>, &str); 3] = [
+        (
+            "truncated",
+            bytes[..bytes.len() / 2].to_vec(),
+            "not a valid safetensors file",
+        ),
+        (
+            "garbage",
+            b"hello, world, definitely not tensors".to_vec(),
+            "not a valid safetensors file",
+        ),
+        ("empty", vec![], "not a valid safetensors file"),
+    ];
+    for (name, data, expect) in cases {
+        let path = dir.path().join(name);
+        std::fs::write(&path, data).unwrap();
+        let msg = Checkpoint::load(&path, &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(name) && msg.contains(expect), "{msg}");
+    }
+    let path = dir.path().join("nometa.safetensors");
+    save_raw(&path, ckpt.tensors.clone().into_iter().collect(), None);
+    let msg = Checkpoint::load(&path, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("ssv.format_version"), "{msg}");
+    let msg = Checkpoint::load(dir.path().join("absent"), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("absent"), "{msg}");
+}
+
+/// A state dict with the released names (our tensors renamed back, plus the leftovers of
+/// progressive growing and a `module.` prefix) loads as `official` and computes the same.
+#[test]
+fn released_state_dict_loads_as_official_and_matches_the_ssv_file() {
+    let mut cfg = ModelConfig::preset("official").unwrap();
+    cfg.s = None;
+    // Full size is 21 GMACs; the name mapping does not depend on the channel counts, so shrink
+    // them while keeping the 128 px, five-block layout.
+    cfg.v.stem_channels = 4;
+    cfg.v.block_channels = vec![8, 8, 8, 8, 8];
+    cfg.v.final_channels = 8;
+    cfg.v.head_channels = 256;
+    let ckpt = random_checkpoint(&cfg, false);
+    let to_official = |name: &str| -> String {
+        let n = name.strip_prefix("v.").unwrap();
+        let (module, param) = n.rsplit_once('.').unwrap();
+        let param = if param == "weight" {
+            "weight_orig"
+        } else {
+            "bias"
+        };
+        let angle = |a: &str| match a {
+            "azimuth" => "a",
+            "elevation" => "e",
+            _ => "t",
+        };
+        let parts: Vec<&str> = module.split('.').collect();
+        let m = match parts.as_slice() {
+            ["stem"] => "from_rgb.3.conv".to_string(),
+            ["stem_skip"] => "from_rgb.4.conv".to_string(),
+            ["blocks", i, c] => format!(
+                "progression.{}.conv.{}.conv",
+                3 + i.parse::<usize>().unwrap(),
+                if *c == "conv1" { 0 } else { 3 }
+            ),
+            ["final", c] => format!(
+                "progression.8.conv.{}.conv",
+                if *c == "conv1" { 0 } else { 3 }
+            ),
+            ["score"] => "class_linear.linear".into(),
+            ["style"] => "z_linear.linear".into(),
+            [a, "fc"] => format!("head_fc_{}.0.linear", angle(a)),
+            [a, "log_ccss"] => format!("head_x2_y2_mag_{}.linear", angle(a)),
+            [a, "sign"] => format!("head_sin_cos_direc_{}.linear", angle(a)),
+            _ => panic!("{name}"),
+        };
+        format!("module.{m}.{param}")
+    };
+    let mut tensors: Vec<(String, Tensor)> = ckpt
+        .tensors
+        .iter()
+        .map(|(k, v)| (to_official(k), v.clone()))
+        .collect();
+    let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &Device::Cpu).unwrap();
+    tensors.push((
+        "module.from_rgb.0.conv.weight_orig".into(),
+        z(&[16, 3, 1, 1]),
+    ));
+    tensors.push(("module.progression.0.conv.0.conv.bias".into(), z(&[32])));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("vpnet.safetensors");
+    save_raw(&path, tensors.clone(), None);
+
+    let official = Checkpoint::load(&path, &Device::Cpu).unwrap();
+    assert_eq!(official.origin, Origin::Official);
+    assert_eq!(official.ignored.len(), 2);
+    assert!(official.config.v.skip_first_block);
+    let x = images(1, 128, 5);
+    // heads sizes of the official preset are fixed; only the style size is read off the file
+    let mut expected_cfg = cfg.clone();
+    expected_cfg.v.style_dim = official.config.v.style_dim;
+    let a = ckpt.viewpoint_net().unwrap().predict(&x).unwrap();
+    let b = official.viewpoint_net().unwrap().predict(&x).unwrap();
+    assert_eq!(
+        max_abs_diff(&a.heads.tilt.log_ccss, &b.heads.tilt.log_ccss),
+        0.0
+    );
+
+    // an unknown released-looking name is reported, not silently dropped
+    tensors.push(("module.head_fc_q.0.linear.bias".into(), z(&[3])));
+    save_raw(&path, tensors, None);
+    let msg = Checkpoint::load(&path, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("unexpected module.head_fc_q.0.linear.bias"),
+        "{msg}"
+    );
+}
