@@ -1,13 +1,712 @@
-//! Stride-1 2D convolution and the equalized-learning-rate conv layer (SPEC section 4).
-// CONTRACT STUB: replaced by the fast CPU implementation.
+//! Stride-1 2D convolution and the equalized-learning-rate conv layer (SPEC section 4; the
+//! convolutions of supplementary Tables 4 and 5).
+//!
+//! On the CPU (f32, f64) the convolution is an implicit GEMM. The input is zero-padded once;
+//! for each kernel tap (i, j) the padded image read from offset `i * Wp + j` already *is* that
+//! tap's (Cin x Ho*Wp) matrix of input columns (rows Hp*Wp apart, columns contiguous), so
+//! `Y += W_tap * X_tap` runs on it directly and no im2col buffer is ever built. Each output row
+//! then carries `kw - 1` wrapped-around columns, which are dropped at the end.
+//!
+//! Forward, input gradient and weight gradient are the three partial derivatives of one
+//! trilinear form `T(x, w, g) = <conv(x, w), g>`. Each is a custom op whose backward is
+//! expressed through the other two, so gradients are exact to any order (the WGAN-GP gradient
+//! penalty differentiates the input gradient once more). Other devices and dtypes use candle's
+//! built-in `conv2d`.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    bail, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor, WithDType,
+};
 use candle_nn::{Init, VarBuilder};
+use gemm::Parallelism;
+use rayon::prelude::*;
 
 /// Stride-1 convolution of `xs` (B, Cin, H, W) with `weight` (Cout, Cin, kh, kw), zero padding
 /// `padding` on every side. Differentiable to any order.
 pub fn conv2d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
-    xs.conv2d(weight, padding, 1, 1, 1)
+    // Validated here so that the fallback reports the same errors.
+    Geom::forward(xs.dims(), weight.dims(), padding)?;
+    let fast = xs.device().is_cpu()
+        && weight.device().is_cpu()
+        && matches!(xs.dtype(), DType::F32 | DType::F64)
+        && xs.dtype() == weight.dtype();
+    if fast {
+        apply(Kind::Forward, xs, weight, padding)
+    } else {
+        xs.conv2d(weight, padding, 1, 1, 1)
+    }
+}
+
+/// `d T / d x` for `T = <conv(x, w), g>`: the gradient of [`conv2d`] with respect to its input.
+fn input_grad(grad: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
+    apply(Kind::InputGrad, grad, weight, padding)
+}
+
+/// `d T / d w`: the gradient of [`conv2d`] with respect to its weight.
+fn weight_grad(xs: &Tensor, grad: &Tensor, padding: usize) -> Result<Tensor> {
+    apply(Kind::WeightGrad, xs, grad, padding)
+}
+
+fn apply(kind: Kind, a: &Tensor, b: &Tensor, padding: usize) -> Result<Tensor> {
+    a.contiguous()?
+        .apply_op2(&b.contiguous()?, ConvOp { kind, padding })
+}
+
+/// Sizes of one convolution, whichever of its three tensors they were read from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Geom {
+    batch: usize,
+    c_in: usize,
+    c_out: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    pad: usize,
+}
+
+impl Geom {
+    fn hp(&self) -> usize {
+        self.h + 2 * self.pad
+    }
+    fn wp(&self) -> usize {
+        self.w + 2 * self.pad
+    }
+    fn ho(&self) -> usize {
+        self.hp() + 1 - self.kh
+    }
+    fn wo(&self) -> usize {
+        self.wp() + 1 - self.kw
+    }
+    fn taps(&self) -> usize {
+        self.kh * self.kw
+    }
+
+    fn checked(self) -> Result<Self> {
+        let dims = [
+            self.batch, self.c_in, self.c_out, self.h, self.w, self.kh, self.kw,
+        ];
+        if dims[1..].contains(&0) {
+            bail!("conv2d: empty channel, spatial or kernel dimension in {self:?}")
+        }
+        if self.kh > self.hp() || self.kw > self.wp() {
+            bail!(
+                "conv2d: kernel {}x{} larger than the padded input {}x{}",
+                self.kh,
+                self.kw,
+                self.hp(),
+                self.wp()
+            )
+        }
+        Ok(self)
+    }
+
+    /// From x (B, Cin, H, W) and w (Cout, Cin, kh, kw).
+    fn forward(x: &[usize], w: &[usize], pad: usize) -> Result<Self> {
+        let (&[batch, c_in, h, wd], &[c_out, c_in_w, kh, kw]) = (x, w) else {
+            bail!("conv2d: expected input (B, Cin, H, W) and weight (Cout, Cin, kh, kw), got {x:?} and {w:?}")
+        };
+        if c_in != c_in_w {
+            bail!("conv2d: input has {c_in} channels but the weight expects {c_in_w}")
+        }
+        Self {
+            batch,
+            c_in,
+            c_out,
+            h,
+            w: wd,
+            kh,
+            kw,
+            pad,
+        }
+        .checked()
+    }
+
+    /// From the output gradient g (B, Cout, Ho, Wo) and w: stride 1 makes H = Ho + kh - 1 - 2p.
+    fn input_grad(g: &[usize], w: &[usize], pad: usize) -> Result<Self> {
+        let (&[batch, c_out, ho, wo], &[c_out_w, c_in, kh, kw]) = (g, w) else {
+            bail!("conv2d input grad: expected rank-4 gradient and weight, got {g:?} and {w:?}")
+        };
+        let (Some(h), Some(wd)) = (
+            (ho + kh).checked_sub(1 + 2 * pad),
+            (wo + kw).checked_sub(1 + 2 * pad),
+        ) else {
+            bail!("conv2d input grad: gradient {g:?} too small for kernel {kh}x{kw} and padding {pad}")
+        };
+        if c_out != c_out_w {
+            bail!("conv2d input grad: gradient has {c_out} channels but the weight has {c_out_w}")
+        }
+        Self {
+            batch,
+            c_in,
+            c_out,
+            h,
+            w: wd,
+            kh,
+            kw,
+            pad,
+        }
+        .checked()
+    }
+
+    /// From x and the output gradient g: kh = H + 2p + 1 - Ho.
+    fn weight_grad(x: &[usize], g: &[usize], pad: usize) -> Result<Self> {
+        let (&[batch, c_in, h, wd], &[batch_g, c_out, ho, wo]) = (x, g) else {
+            bail!("conv2d weight grad: expected rank-4 input and gradient, got {x:?} and {g:?}")
+        };
+        let (Some(kh), Some(kw)) = (
+            (h + 2 * pad + 1).checked_sub(ho),
+            (wd + 2 * pad + 1).checked_sub(wo),
+        ) else {
+            bail!("conv2d weight grad: gradient {g:?} larger than the padded input {x:?}")
+        };
+        if batch != batch_g {
+            bail!("conv2d weight grad: batch {batch} of the input but {batch_g} of the gradient")
+        }
+        Self {
+            batch,
+            c_in,
+            c_out,
+            h,
+            w: wd,
+            kh,
+            kw,
+            pad,
+        }
+        .checked()
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Kind {
+    /// (x, w) -> y
+    Forward,
+    /// (g, w) -> dT/dx
+    InputGrad,
+    /// (x, g) -> dT/dw
+    WeightGrad,
+}
+
+struct ConvOp {
+    kind: Kind,
+    padding: usize,
+}
+
+impl ConvOp {
+    fn geom(&self, a: &[usize], b: &[usize]) -> Result<Geom> {
+        match self.kind {
+            Kind::Forward => Geom::forward(a, b, self.padding),
+            Kind::InputGrad => Geom::input_grad(a, b, self.padding),
+            Kind::WeightGrad => Geom::weight_grad(a, b, self.padding),
+        }
+    }
+
+    fn run<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
+        match self.kind {
+            Kind::Forward => (
+                forward_cpu(g, a, b),
+                (g.batch, g.c_out, g.ho(), g.wo()).into(),
+            ),
+            Kind::InputGrad => (input_grad_cpu(g, a, b), (g.batch, g.c_in, g.h, g.w).into()),
+            Kind::WeightGrad => (
+                weight_grad_cpu(g, a, b),
+                (g.c_out, g.c_in, g.kh, g.kw).into(),
+            ),
+        }
+    }
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        match self.kind {
+            Kind::Forward => "ssv-conv2d",
+            Kind::InputGrad => "ssv-conv2d-input-grad",
+            Kind::WeightGrad => "ssv-conv2d-weight-grad",
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.geom(l1.dims(), l2.dims())?;
+        Ok(match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                let (out, shape) = self.run(&g, contiguous(a, l1)?, contiguous(b, l2)?);
+                (CpuStorage::F32(out), shape)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                let (out, shape) = self.run(&g, contiguous(a, l1)?, contiguous(b, l2)?);
+                (CpuStorage::F64(out), shape)
+            }
+            _ => bail!(
+                "{}: f32 or f64 operands of one dtype expected, got {:?} and {:?}",
+                self.name(),
+                s1.dtype(),
+                s2.dtype()
+            ),
+        })
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // A leaf constant (the input image, a frozen weight) needs no gradient: skip its gemms.
+        let when = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| t.track_op().then(f).transpose();
+        let p = self.padding;
+        // Every partial of T(x, w, g) is bilinear in the other two arguments, so the partials of
+        // one partial are the remaining two with `grad` in the differentiated slot.
+        Ok(match self.kind {
+            Kind::Forward => (
+                when(a, &|| input_grad(grad, b, p))?,
+                when(b, &|| weight_grad(a, grad, p))?,
+            ),
+            Kind::InputGrad => (
+                when(a, &|| apply(Kind::Forward, grad, b, p))?,
+                when(b, &|| weight_grad(grad, a, p))?,
+            ),
+            Kind::WeightGrad => (
+                when(a, &|| input_grad(b, grad, p))?,
+                when(b, &|| apply(Kind::Forward, a, grad, p))?,
+            ),
+        })
+    }
+}
+
+fn contiguous<'a, T>(data: &'a [T], layout: &Layout) -> Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => bail!("conv2d: operands must be contiguous"),
+    }
+}
+
+/// The element types gemm runs on.
+trait Elem: WithDType {}
+impl Elem for f32 {}
+impl Elem for f64 {}
+
+/// A strided matrix inside a slice: element (r, c) at `offset + r * rs + c * cs`.
+#[derive(Debug, Clone, Copy)]
+struct View {
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl View {
+    fn dense(offset: usize, rows: usize, cols: usize, rs: usize) -> Self {
+        Self {
+            offset,
+            rows,
+            cols,
+            rs,
+            cs: 1,
+        }
+    }
+    fn t(self) -> Self {
+        Self {
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+            ..self
+        }
+    }
+    fn fits(&self, len: usize) -> bool {
+        self.rows == 0
+            || self.cols == 0
+            || self.offset + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < len
+    }
+}
+
+/// `dst = lhs * rhs`, or `dst += lhs * rhs` when `accumulate`. Each view is checked against its
+/// slice, which is what keeps the raw gemm call in bounds.
+fn matmul<T: Elem>(
+    dst: (&mut [T], View),
+    lhs: (&[T], View),
+    rhs: (&[T], View),
+    accumulate: bool,
+    par: Parallelism,
+) {
+    let ((d, dv), (l, lv), (r, rv)) = (dst, lhs, rhs);
+    assert!(
+        dv.rows == lv.rows && lv.cols == rv.rows && rv.cols == dv.cols,
+        "gemm shapes {dv:?} {lv:?} {rv:?}"
+    );
+    assert!(
+        dv.fits(d.len()) && lv.fits(l.len()) && rv.fits(r.len()),
+        "gemm view out of bounds"
+    );
+    let (one, zero) = (T::from_f64(1.), T::from_f64(0.));
+    // SAFETY: all three views lie inside their slices (checked above), `dst` is borrowed
+    // mutably and so overlaps neither operand, and `Elem` admits only f32 and f64.
+    unsafe {
+        gemm::gemm(
+            dv.rows,
+            dv.cols,
+            lv.cols,
+            d.as_mut_ptr().add(dv.offset),
+            dv.cs as isize,
+            dv.rs as isize,
+            accumulate,
+            l.as_ptr().add(lv.offset),
+            lv.cs as isize,
+            lv.rs as isize,
+            r.as_ptr().add(rv.offset),
+            rv.cs as isize,
+            rv.rs as isize,
+            if accumulate { one } else { zero },
+            one,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Per-thread work buffers, reused from image to image.
+struct Scratch<T> {
+    padded: Vec<T>,
+    wide: Vec<T>,
+}
+
+impl<T> Default for Scratch<T> {
+    fn default() -> Self {
+        Self {
+            padded: Vec::new(),
+            wide: Vec::new(),
+        }
+    }
+}
+
+/// Zero-pads (c, h, w) by `ph` rows and `pw` columns on each side into `dst`; negative amounts
+/// crop instead. Returns the new (h, w).
+fn pad_into<T: Elem>(
+    src: &[T],
+    (c, h, w): (usize, usize, usize),
+    (ph, pw): (isize, isize),
+    dst: &mut Vec<T>,
+) -> (usize, usize) {
+    let (hs, ws) = (
+        (h as isize + 2 * ph) as usize,
+        (w as isize + 2 * pw) as usize,
+    );
+    dst.clear();
+    dst.resize(c * hs * ws, T::from_f64(0.));
+    let (x0, sx0, cols) = (pw.max(0) as usize, (-pw).max(0) as usize, w.min(ws));
+    for ch in 0..c {
+        for y in 0..hs {
+            let sy = y as isize - ph;
+            if sy < 0 || sy >= h as isize {
+                continue;
+            }
+            let s = (ch * h + sy as usize) * w + sx0;
+            let d = (ch * hs + y) * ws + x0;
+            dst[d..d + cols].copy_from_slice(&src[s..s + cols]);
+        }
+    }
+    (hs, ws)
+}
+
+/// A weight tensor (Cout, Cin, kh, kw) as one `rows x cols` matrix per kernel tap: W_tap for
+/// the forward pass, or the flipped, transposed W^T_(kh-1-i, kw-1-j) for the input gradient.
+#[derive(Clone, Copy)]
+struct Taps {
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+    kh: usize,
+    kw: usize,
+    flipped: bool,
+}
+
+impl Taps {
+    fn forward(g: &Geom) -> Self {
+        let t = g.taps();
+        Self {
+            rows: g.c_out,
+            cols: g.c_in,
+            rs: g.c_in * t,
+            cs: t,
+            kh: g.kh,
+            kw: g.kw,
+            flipped: false,
+        }
+    }
+    fn transposed_flipped(g: &Geom) -> Self {
+        let t = g.taps();
+        Self {
+            rows: g.c_in,
+            cols: g.c_out,
+            rs: t,
+            cs: g.c_in * t,
+            kh: g.kh,
+            kw: g.kw,
+            flipped: true,
+        }
+    }
+    fn view(&self, i: usize, j: usize) -> View {
+        let tap = if self.flipped {
+            (self.kh - 1 - i) * self.kw + (self.kw - 1 - j)
+        } else {
+            i * self.kw + j
+        };
+        View {
+            offset: tap,
+            rows: self.rows,
+            cols: self.cols,
+            rs: self.rs,
+            cs: self.cs,
+        }
+    }
+}
+
+/// One image of `out (rows, hs-kh+1, ws-kw+1) = sum_(i,j) Taps(i,j) * shift_(i,j)(pad(src))`,
+/// `src` being (taps.cols, h, w).
+#[allow(clippy::too_many_arguments)]
+fn correlate_image<T: Elem>(
+    src: &[T],
+    (h, w): (usize, usize),
+    pad: (isize, isize),
+    taps: &Taps,
+    weight: &[T],
+    out: &mut [T],
+    scratch: &mut Scratch<T>,
+    par: Parallelism,
+) {
+    let c = taps.cols;
+    let (src, hs, ws) = if pad == (0, 0) {
+        (src, h, w)
+    } else {
+        let (hs, ws) = pad_into(src, (c, h, w), pad, &mut scratch.padded);
+        (&scratch.padded[..], hs, ws)
+    };
+    let (ho, wo) = (hs + 1 - taps.kh, ws + 1 - taps.kw);
+    // Output columns live on the padded-width grid; the last row needs only `wo` of them.
+    let len = (ho - 1) * ws + wo;
+    let dense = wo == ws;
+    let (dst, dst_rs) = if dense {
+        (&mut out[..], ho * wo)
+    } else {
+        scratch.wide.resize(taps.rows * len, T::from_f64(0.));
+        (&mut scratch.wide[..], len)
+    };
+    for i in 0..taps.kh {
+        for j in 0..taps.kw {
+            let first = i == 0 && j == 0;
+            let shifted = View::dense(i * ws + j, c, len, hs * ws);
+            let dv = View::dense(0, taps.rows, len, dst_rs);
+            matmul(
+                (&mut *dst, dv),
+                (weight, taps.view(i, j)),
+                (src, shifted),
+                !first,
+                par,
+            );
+        }
+    }
+    if !dense {
+        for (row, o) in out.chunks_exact_mut(wo).enumerate() {
+            let s = (row / ho) * len + (row % ho) * ws;
+            o.copy_from_slice(&scratch.wide[s..s + wo]);
+        }
+    }
+}
+
+/// How the batch is spread over the rayon threads: whole images per thread (no
+/// synchronisation inside gemm) for the first `bulk` images, gemm's own threads for the rest.
+struct Split {
+    threads: usize,
+    bulk: usize,
+}
+
+impl Split {
+    fn new(batch: usize) -> Self {
+        let threads = rayon::current_num_threads().max(1);
+        Self {
+            threads,
+            bulk: batch - batch % threads,
+        }
+    }
+    fn per_thread(&self) -> usize {
+        self.bulk / self.threads
+    }
+    fn rest_parallelism(&self) -> Parallelism {
+        if self.threads > 1 {
+            Parallelism::Rayon(self.threads)
+        } else {
+            Parallelism::None
+        }
+    }
+}
+
+/// Runs `f(image_in, image_out, scratch, parallelism)` for every image of the batch.
+fn per_image<T: Elem>(
+    batch: usize,
+    input: (&[T], usize),
+    out_len: usize,
+    f: impl Fn(&[T], &mut [T], &mut Scratch<T>, Parallelism) + Sync,
+) -> Vec<T> {
+    let (input, in_len) = input;
+    let mut out = vec![T::from_f64(0.); batch * out_len];
+    let split = Split::new(batch);
+    let (bulk_out, rest_out) = out.split_at_mut(split.bulk * out_len);
+    let (bulk_in, rest_in) = input.split_at(split.bulk * in_len);
+    if split.bulk > 0 {
+        let n = split.per_thread();
+        bulk_out
+            .par_chunks_mut(n * out_len)
+            .zip(bulk_in.par_chunks(n * in_len))
+            .for_each(|(o, x)| {
+                let mut scratch = Scratch::default();
+                for (o, x) in o.chunks_exact_mut(out_len).zip(x.chunks_exact(in_len)) {
+                    f(x, o, &mut scratch, Parallelism::None)
+                }
+            });
+    }
+    let mut scratch = Scratch::default();
+    for (o, x) in rest_out
+        .chunks_exact_mut(out_len)
+        .zip(rest_in.chunks_exact(in_len))
+    {
+        f(x, o, &mut scratch, split.rest_parallelism())
+    }
+    out
+}
+
+fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    let taps = Taps::forward(g);
+    let pad = (g.pad as isize, g.pad as isize);
+    per_image(
+        g.batch,
+        (x, g.c_in * g.h * g.w),
+        g.c_out * g.ho() * g.wo(),
+        |x, y, s, par| correlate_image(x, (g.h, g.w), pad, &taps, w, y, s, par),
+    )
+}
+
+/// dx = full correlation of the output gradient with the flipped, transposed kernel: pad the
+/// gradient by `k - 1 - p` (a crop when p > k - 1) and run the forward kernel.
+fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T]) -> Vec<T> {
+    let taps = Taps::transposed_flipped(g);
+    let pad = (
+        g.kh as isize - 1 - g.pad as isize,
+        g.kw as isize - 1 - g.pad as isize,
+    );
+    let (ho, wo) = (g.ho(), g.wo());
+    per_image(
+        g.batch,
+        (grad, g.c_out * ho * wo),
+        g.c_in * g.h * g.w,
+        |gy, dx, s, par| correlate_image(gy, (ho, wo), pad, &taps, w, dx, s, par),
+    )
+}
+
+/// dw_tap (Cout x Cin) = sum over images of G (Cout x L) * X_tap^T (L x Cin), where G is the
+/// output gradient spread onto the padded-width grid with zeros in the wrapped columns, so the
+/// same strided view of the padded input serves as in the forward pass.
+fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
+    let (hp, wp, ho, wo, taps) = (g.hp(), g.wp(), g.ho(), g.wo(), g.taps());
+    let (in_len, g_len, acc_len) = (
+        g.c_in * g.h * g.w,
+        g.c_out * ho * wo,
+        taps * g.c_out * g.c_in,
+    );
+    let len = (ho - 1) * wp + wo;
+    let image = |x: &[T], gy: &[T], acc: &mut [T], first: bool, s: &mut Scratch<T>, par| {
+        let src = if g.pad == 0 {
+            x
+        } else {
+            pad_into(
+                x,
+                (g.c_in, g.h, g.w),
+                (g.pad as isize, g.pad as isize),
+                &mut s.padded,
+            );
+            &s.padded[..]
+        };
+        let (gmat, g_rs) = if wo == wp {
+            (gy, ho * wo)
+        } else {
+            s.wide.clear();
+            s.wide.resize(g.c_out * len, T::from_f64(0.));
+            for (row, r) in gy.chunks_exact(wo).enumerate() {
+                let d = (row / ho) * len + (row % ho) * wp;
+                s.wide[d..d + wo].copy_from_slice(r);
+            }
+            (&s.wide[..], len)
+        };
+        for i in 0..g.kh {
+            for j in 0..g.kw {
+                let t = i * g.kw + j;
+                let dv = View::dense(t * g.c_out * g.c_in, g.c_out, g.c_in, g.c_in);
+                let shifted = View::dense(i * wp + j, g.c_in, len, hp * wp).t();
+                matmul(
+                    (&mut *acc, dv),
+                    (gmat, View::dense(0, g.c_out, len, g_rs)),
+                    (src, shifted),
+                    !first,
+                    par,
+                );
+            }
+        }
+    };
+    let split = Split::new(g.batch);
+    let mut acc = vec![T::from_f64(0.); acc_len];
+    if split.bulk > 0 {
+        let n = split.per_thread();
+        let partials: Vec<Vec<T>> = x[..split.bulk * in_len]
+            .par_chunks(n * in_len)
+            .zip(grad[..split.bulk * g_len].par_chunks(n * g_len))
+            .map(|(xs, gs)| {
+                let (mut part, mut s) = (vec![T::from_f64(0.); acc_len], Scratch::default());
+                for (k, (x, gy)) in xs
+                    .chunks_exact(in_len)
+                    .zip(gs.chunks_exact(g_len))
+                    .enumerate()
+                {
+                    image(x, gy, &mut part, k == 0, &mut s, Parallelism::None);
+                }
+                part
+            })
+            .collect();
+        for part in &partials {
+            acc.iter_mut().zip(part).for_each(|(a, &p)| *a += p);
+        }
+    }
+    let mut s = Scratch::default();
+    let rest = x[split.bulk * in_len..]
+        .chunks_exact(in_len)
+        .zip(grad[split.bulk * g_len..].chunks_exact(g_len));
+    for (k, (x, gy)) in rest.enumerate() {
+        image(
+            x,
+            gy,
+            &mut acc,
+            split.bulk == 0 && k == 0,
+            &mut s,
+            split.rest_parallelism(),
+        );
+    }
+    // (taps, Cout, Cin) -> (Cout, Cin, kh, kw)
+    let mut out = vec![T::from_f64(0.); acc_len];
+    for (t, plane) in acc.chunks_exact(g.c_out * g.c_in).enumerate() {
+        for (oc, &v) in plane.iter().enumerate() {
+            out[oc * taps + t] = v;
+        }
+    }
+    out
 }
 
 /// Conv with equalized learning rate: the stored weight is N(0, 1) and is multiplied by
@@ -21,11 +720,61 @@ pub struct EqualConv2d {
 }
 
 impl EqualConv2d {
-    pub fn new(in_c: usize, out_c: usize, kernel: usize, padding: usize, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints((out_c, in_c, kernel, kernel), "weight", Init::Randn { mean: 0., stdev: 1. })?;
+    /// Tensor names `weight` (out_c, in_c, kernel, kernel) ~ N(0, 1) and `bias` (out_c) = 0.
+    pub fn new(
+        in_c: usize,
+        out_c: usize,
+        kernel: usize,
+        padding: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if in_c == 0 || out_c == 0 || kernel == 0 {
+            bail!("EqualConv2d: empty layer {in_c} -> {out_c}, kernel {kernel}")
+        }
+        let weight = vb.get_with_hints(
+            (out_c, in_c, kernel, kernel),
+            "weight",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
         let bias = vb.get_with_hints(out_c, "bias", Init::Const(0.))?;
         let scale = (2.0 / (in_c * kernel * kernel) as f64).sqrt();
-        Ok(Self { weight, bias, scale, padding })
+        Ok(Self {
+            weight,
+            bias,
+            scale,
+            padding,
+        })
+    }
+
+    /// The stored, unscaled weight.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
+    /// `sqrt(2 / fan_in)`.
+    pub fn scale(&self) -> f64 {
+        self.scale
+    }
+
+    pub fn padding(&self) -> usize {
+        self.padding
+    }
+
+    /// The inference form: the scale folded into a detached copy of the weight, once, so a
+    /// forward pass is just the convolution and the bias.
+    pub fn folded(&self) -> Result<FoldedConv2d> {
+        Ok(FoldedConv2d {
+            weight: (self.weight.detach() * self.scale)?,
+            bias: self.bias.detach(),
+            padding: self.padding,
+        })
     }
 }
 
@@ -33,5 +782,389 @@ impl Module for EqualConv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let w = (&self.weight * self.scale)?;
         conv2d(xs, &w, self.padding)?.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+    }
+}
+
+/// An [`EqualConv2d`] frozen for inference (see [`EqualConv2d::folded`]); not differentiable
+/// with respect to its parameters.
+#[derive(Debug, Clone)]
+pub struct FoldedConv2d {
+    weight: Tensor,
+    bias: Tensor,
+    padding: usize,
+}
+
+impl FoldedConv2d {
+    /// The effective weight, `scale * stored weight`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
+    pub fn padding(&self) -> usize {
+        self.padding
+    }
+}
+
+impl Module for FoldedConv2d {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        conv2d(xs, &self.weight, self.padding)?.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use candle_nn::VarMap;
+
+    /// Central differences of `f` at `x`, in f64.
+    pub(crate) fn finite_diff(f: impl Fn(&[f64]) -> f64, x: &[f64], h: f64) -> Vec<f64> {
+        let mut x = x.to_vec();
+        (0..x.len())
+            .map(|i| {
+                let x0 = x[i];
+                x[i] = x0 + h;
+                let up = f(&x);
+                x[i] = x0 - h;
+                let down = f(&x);
+                x[i] = x0;
+                (up - down) / (2. * h)
+            })
+            .collect()
+    }
+
+    /// Max abs difference relative to the largest reference magnitude.
+    pub(crate) fn assert_close(got: &[f64], want: &[f64], rtol: f64, what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: length");
+        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
+        let err = got
+            .iter()
+            .zip(want)
+            .fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            err <= rtol * scale,
+            "{what}: max error {err:e} vs scale {scale:e} (rtol {rtol:e})"
+        );
+    }
+
+    /// Deterministic values in [-1, 1) (a small LCG), so tests need no RNG state.
+    pub(crate) fn values(n: usize, seed: u64) -> Vec<f64> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2. - 1.
+            })
+            .collect()
+    }
+
+    pub(crate) fn tensor(v: &[f64], shape: &[usize]) -> Tensor {
+        Tensor::from_slice(v, shape, &Device::Cpu).unwrap()
+    }
+
+    pub(crate) fn flat(t: &Tensor) -> Vec<f64> {
+        t.to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+
+    /// The definition: y[b,o,r,c] = sum_(i,kh,kw) w[o,i,kh,kw] * x[b,i,r+kh-p,c+kw-p] (zero outside).
+    fn naive_conv(
+        x: &[f64],
+        xs: [usize; 4],
+        w: &[f64],
+        ws: [usize; 4],
+        p: usize,
+    ) -> (Vec<f64>, [usize; 4]) {
+        let ([b, ci, h, wd], [co, _, kh, kw]) = (xs, ws);
+        let (ho, wo) = (h + 2 * p + 1 - kh, wd + 2 * p + 1 - kw);
+        let mut y = vec![0.; b * co * ho * wo];
+        for n in 0..b {
+            for o in 0..co {
+                for r in 0..ho {
+                    for c in 0..wo {
+                        let mut acc = 0.;
+                        for i in 0..ci {
+                            for u in 0..kh {
+                                for v in 0..kw {
+                                    let (yy, xx) = (
+                                        (r + u) as isize - p as isize,
+                                        (c + v) as isize - p as isize,
+                                    );
+                                    if yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < wd
+                                    {
+                                        acc += w[((o * ci + i) * kh + u) * kw + v]
+                                            * x[((n * ci + i) * h + yy as usize) * wd
+                                                + xx as usize];
+                                    }
+                                }
+                            }
+                        }
+                        y[((n * co + o) * ho + r) * wo + c] = acc;
+                    }
+                }
+            }
+        }
+        (y, [b, co, ho, wo])
+    }
+
+    /// (kh, kw, padding) cases: 1x1, 3x3, 4x4, rectangular, and padding wider than the kernel.
+    const CASES: [(usize, usize, usize); 8] = [
+        (1, 1, 0),
+        (1, 1, 1),
+        (3, 3, 0),
+        (3, 3, 1),
+        (4, 4, 0),
+        (4, 4, 1),
+        (2, 3, 1),
+        (3, 1, 2),
+    ];
+
+    fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(f)
+    }
+
+    #[test]
+    fn forward_matches_naive_loops() {
+        let (ci, co, h, w) = (3, 4, 5, 7);
+        for (case, &(kh, kw, p)) in CASES.iter().enumerate() {
+            // 1 thread: per-image gemms; 2 threads: whole images per thread; 3 threads with
+            // B = 2: the gemm-parallel remainder.
+            for (b, threads) in [(2, 1), (2, 2), (2, 3), (3, 2)] {
+                let x = values(b * ci * h * w, case as u64);
+                let wt = values(co * ci * kh * kw, 100 + case as u64);
+                let (want, shape) = naive_conv(&x, [b, ci, h, w], &wt, [co, ci, kh, kw], p);
+                for dtype in [DType::F64, DType::F32] {
+                    let xt = tensor(&x, &[b, ci, h, w]).to_dtype(dtype).unwrap();
+                    let wt = tensor(&wt, &[co, ci, kh, kw]).to_dtype(dtype).unwrap();
+                    let y = in_pool(threads, || conv2d(&xt, &wt, p)).unwrap();
+                    assert_eq!(y.dims(), shape, "shape {kh}x{kw} p{p}");
+                    let rtol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
+                    assert_close(
+                        &flat(&y),
+                        &want,
+                        rtol,
+                        &format!("{dtype:?} {kh}x{kw} p{p} B{b} t{threads}"),
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn strided_inputs_are_accepted() {
+        let x = tensor(&values(2 * 3 * 4 * 5, 1), &[2, 3, 5, 4])
+            .transpose(2, 3)
+            .unwrap();
+        let w = tensor(&values(2 * 3 * 9, 2), &[2, 3, 3, 3]);
+        let want = x.contiguous().unwrap().conv2d(&w, 1, 1, 1, 1).unwrap();
+        assert_close(
+            &flat(&conv2d(&x, &w, 1).unwrap()),
+            &flat(&want),
+            1e-13,
+            "transposed input",
+        );
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let x = tensor(&values(2 * 3 * 4 * 4, 1), &[2, 3, 4, 4]);
+        let w = |c, k| tensor(&values(2 * c * k * k, 2), &[2, c, k, k]);
+        assert!(conv2d(&x, &w(2, 3), 1).is_err(), "channel mismatch");
+        assert!(
+            conv2d(&x, &w(3, 7), 1).is_err(),
+            "kernel larger than the padded input"
+        );
+        assert!(
+            conv2d(&x.flatten_all().unwrap(), &w(3, 3), 1).is_err(),
+            "rank 1 input"
+        );
+    }
+
+    fn var(v: &[f64], shape: &[usize]) -> Var {
+        Var::from_tensor(&tensor(v, shape)).unwrap()
+    }
+
+    fn conv_f64(x: &[f64], xs: [usize; 4], w: &[f64], ws: [usize; 4], p: usize) -> Tensor {
+        conv2d(&tensor(x, &xs), &tensor(w, &ws), p).unwrap()
+    }
+
+    #[test]
+    fn first_gradients_match_finite_differences() {
+        let (b, ci, co, h, w) = (2, 2, 3, 4, 5);
+        for (case, &(kh, kw, p)) in CASES.iter().enumerate() {
+            let (xs, ws) = ([b, ci, h, w], [co, ci, kh, kw]);
+            let (x0, w0) = (
+                values(b * ci * h * w, case as u64),
+                values(co * ci * kh * kw, 7 + case as u64),
+            );
+            let (ho, wo) = (h + 2 * p + 1 - kh, w + 2 * p + 1 - kw);
+            // A non-linear loss, so the gradients depend on where they are taken.
+            let r = tensor(
+                &values(b * co * ho * wo, 50 + case as u64),
+                &[b, co, ho, wo],
+            );
+            let loss = |y: &Tensor| y.sqr().unwrap().mul(&r).unwrap().sum_all().unwrap();
+            let (xv, wv) = (var(&x0, &xs), var(&w0, &ws));
+            let grads = loss(&conv2d(&xv, &wv, p).unwrap()).backward().unwrap();
+            let value = |t: &Tensor| t.to_scalar::<f64>().unwrap();
+            let fd_x = finite_diff(|x| value(&loss(&conv_f64(x, xs, &w0, ws, p))), &x0, 1e-5);
+            let fd_w = finite_diff(|w| value(&loss(&conv_f64(&x0, xs, w, ws, p))), &w0, 1e-5);
+            let what = format!("{kh}x{kw} p{p}");
+            assert_close(
+                &flat(grads.get(&xv).unwrap()),
+                &fd_x,
+                1e-7,
+                &format!("dx {what}"),
+            );
+            assert_close(
+                &flat(grads.get(&wv).unwrap()),
+                &fd_w,
+                1e-7,
+                &format!("dw {what}"),
+            );
+        }
+    }
+
+    /// Second order, the way WGAN-GP needs it: penalties on the norms of the first gradients,
+    /// differentiated again with respect to both input and weight. Every op's backward is
+    /// exercised: the input-gradient op's through `||dL/dx||^2`, the weight-gradient op's
+    /// through `||dL/dw||^2`.
+    #[test]
+    fn second_gradients_match_finite_differences() {
+        let (b, ci, co, h, w) = (2, 2, 2, 5, 4);
+        for (case, &(kh, kw, p)) in [(3, 3, 1), (4, 4, 0), (2, 3, 1), (1, 1, 1)]
+            .iter()
+            .enumerate()
+        {
+            let (xs, ws) = ([b, ci, h, w], [co, ci, kh, kw]);
+            let (x0, w0) = (
+                values(b * ci * h * w, 20 + case as u64),
+                values(co * ci * kh * kw, 30 + case as u64),
+            );
+            let (ho, wo) = (h + 2 * p + 1 - kh, w + 2 * p + 1 - kw);
+            let r = tensor(
+                &values(b * co * ho * wo, 40 + case as u64),
+                &[b, co, ho, wo],
+            );
+            // penalty(x, w) = ||dL/dx||^2 + ||dL/dw||^2 with L = sum(r * conv(x, w)^2).
+            let penalty = |x: &Var, w: &Var| -> Tensor {
+                let l = conv2d(x, w, p)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .mul(&r)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                let g = l.backward().unwrap();
+                let gx = g.get(x).unwrap().sqr().unwrap().sum_all().unwrap();
+                (gx + g.get(w).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap()
+            };
+            let (xv, wv) = (var(&x0, &xs), var(&w0, &ws));
+            let grads = penalty(&xv, &wv).backward().unwrap();
+            let at = |x: &[f64], w: &[f64]| {
+                penalty(&var(x, &xs), &var(w, &ws))
+                    .to_scalar::<f64>()
+                    .unwrap()
+            };
+            let fd_x = finite_diff(|x| at(x, &w0), &x0, 1e-5);
+            let fd_w = finite_diff(|w| at(&x0, w), &w0, 1e-5);
+            let what = format!("{kh}x{kw} p{p}");
+            assert_close(
+                &flat(grads.get(&xv).unwrap()),
+                &fd_x,
+                1e-7,
+                &format!("d penalty / dx {what}"),
+            );
+            assert_close(
+                &flat(grads.get(&wv).unwrap()),
+                &fd_w,
+                1e-7,
+                &format!("d penalty / dw {what}"),
+            );
+        }
+    }
+
+    #[test]
+    fn equal_conv_scales_names_and_folds() {
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F64, &Device::Cpu);
+        let layer = EqualConv2d::new(3, 2, 3, 1, vb).unwrap();
+        let names: Vec<String> = map.data().lock().unwrap().keys().cloned().collect();
+        assert!(
+            names.contains(&"weight".into()) && names.contains(&"bias".into()),
+            "{names:?}"
+        );
+        map.data().lock().unwrap()["bias"]
+            .set(&tensor(&[0.5, -1.], &[2]))
+            .unwrap();
+        assert!((layer.scale() - (2f64 / 27.).sqrt()).abs() < 1e-15);
+
+        let x = tensor(&values(2 * 3 * 4 * 5, 3), &[2, 3, 4, 5]);
+        let w = flat(layer.weight())
+            .iter()
+            .map(|v| v * layer.scale())
+            .collect::<Vec<_>>();
+        let (y, shape) = naive_conv(&flat(&x), [2, 3, 4, 5], &w, [2, 3, 3, 3], 1);
+        let plane = shape[2] * shape[3];
+        let want: Vec<f64> = y
+            .iter()
+            .enumerate()
+            .map(|(k, v)| v + [0.5, -1.][(k / plane) % 2])
+            .collect();
+        assert_close(
+            &flat(&layer.forward(&x).unwrap()),
+            &want,
+            1e-13,
+            "EqualConv2d",
+        );
+        assert_close(
+            &flat(&layer.folded().unwrap().forward(&x).unwrap()),
+            &want,
+            1e-13,
+            "folded",
+        );
+    }
+
+    #[test]
+    fn equal_conv_parameter_gradients_match_finite_differences() {
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F64, &Device::Cpu);
+        let layer = EqualConv2d::new(2, 3, 3, 1, vb).unwrap();
+        let x = tensor(&values(2 * 2 * 3 * 4, 5), &[2, 2, 3, 4]);
+        let r = tensor(&values(2 * 3 * 3 * 4, 6), &[2, 3, 3, 4]);
+        let loss = |y: Tensor| y.sqr().unwrap().mul(&r).unwrap().sum_all().unwrap();
+        let vars = map.data().lock().unwrap().clone();
+        let grads = loss(layer.forward(&x).unwrap()).backward().unwrap();
+        for name in ["weight", "bias"] {
+            let v = &vars[name];
+            let v0 = flat(v.as_tensor());
+            let fd = finite_diff(
+                |p| {
+                    v.set(&tensor(p, v.dims())).unwrap();
+                    loss(layer.forward(&x).unwrap()).to_scalar::<f64>().unwrap()
+                },
+                &v0,
+                1e-5,
+            );
+            v.set(&tensor(&v0, v.dims())).unwrap();
+            assert_close(&flat(grads.get(v).unwrap()), &fd, 1e-7, name);
+        }
     }
 }
