@@ -188,6 +188,9 @@ mod tests {
         let y3 = lin.forward(&xt.unsqueeze(0).unwrap()).unwrap();
         assert_eq!(y3.dims(), &[1, n, o]);
         assert_close(&flat(&y3), &want, 1e-14, "rank 3");
+        let y1 = lin.forward(&tensor(&x[..i], &[i])).unwrap();
+        assert_eq!(y1.dims(), &[o]);
+        assert_close(&flat(&y1), &want[..o], 1e-14, "rank 1");
         assert!(
             lin.forward(&tensor(&x, &[i, n])).is_err(),
             "wrong feature count"
