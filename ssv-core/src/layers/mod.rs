@@ -4,6 +4,7 @@ pub mod activation;
 pub mod bilinear;
 pub mod conv2d;
 pub mod conv3d;
+pub mod fused;
 pub mod linear;
 pub mod norm;
 pub mod rotate;
