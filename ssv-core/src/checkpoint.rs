@@ -197,9 +197,11 @@ impl Checkpoint {
         })?;
         match version.parse::<u32>() {
             Ok(v) if v <= FORMAT_VERSION => {}
-            _ => return Err(meta_err(format!(
+            _ => {
+                return Err(meta_err(format!(
                 "unsupported format version {version:?} (this build reads up to {FORMAT_VERSION})"
-            ))),
+            )))
+            }
         }
         let config_json = metadata
             .remove(keys::CONFIG)

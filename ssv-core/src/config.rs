@@ -28,6 +28,35 @@ pub struct VConfig {
     pub skip_first_block: bool,
 }
 
+impl VConfig {
+    /// Multiply-accumulates per image of the inference graph (convolutions and linears; the
+    /// normalisations and activations are O(activations) and not counted). With
+    /// `skip_first_block` the skipped block is not computed and the stem runs on the pooled image.
+    pub fn macs_per_image(&self) -> u64 {
+        let r = self.resolution as u64;
+        let b = |i: usize| self.block_channels[i] as u64;
+        let (mut macs, first) = if self.skip_first_block {
+            ((r / 2).pow(2) * 3 * b(0), 1)
+        } else {
+            (r * r * 3 * self.stem_channels as u64, 0)
+        };
+        let mut in_c = if first == 0 {
+            self.stem_channels as u64
+        } else {
+            b(0)
+        };
+        for i in first..self.block_channels.len() {
+            let side = r >> i;
+            macs += side * side * 9 * (in_c * b(i) + b(i) * b(i));
+            in_c = b(i);
+        }
+        let f = self.final_channels as u64;
+        let h = self.head_channels as u64;
+        macs += 16 * 9 * (in_c + 1) * f + 16 * f * f;
+        macs + f * (1 + self.style_dim as u64) + 3 * (f * h + 6 * h)
+    }
+}
+
 /// Sizes of the synthesis network S (supplementary Table 5, SPEC section 4).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SConfig {
@@ -60,6 +89,36 @@ impl SConfig {
 
     pub fn style_dim(&self) -> usize {
         2 * self.style_half
+    }
+
+    /// Multiply-accumulates per image (convolutions and linears, AdaIN's style linears
+    /// included; the trilinear resampling and normalisations are not counted).
+    pub fn macs_per_image(&self) -> u64 {
+        let half = self.style_half as u64;
+        let adain = |c: usize| 2 * 2 * c as u64 * half;
+        let mut macs = 2 * self.mapping_layers as u64 * half * half;
+        let mut in_c: Option<u64> = None;
+        for (i, &c) in self.blocks3d.iter().enumerate() {
+            let (c, vox) = (c as u64, (4u64 << i).pow(3));
+            macs += in_c.map_or(0, |i| vox * 27 * i * c) + vox * 27 * c * c + adain(c as usize);
+            in_c = Some(c);
+        }
+        let vol = self.volume_size() as u64;
+        let mut c = in_c.expect("validated non-empty");
+        for &o in &self.post_rotation {
+            macs += vol.pow(3) * 27 * c * o as u64;
+            c = o as u64;
+        }
+        let p = self.projection_channels as u64;
+        macs += vol * vol * c * vol * p;
+        let mut in_c = p;
+        for (i, &o) in self.blocks2d.iter().enumerate() {
+            let (o, side) = (o as u64, vol << i);
+            macs += side * side * 9 * (in_c * o + o * o) + adain(o as usize);
+            in_c = o;
+        }
+        let r = self.resolution() as u64;
+        macs + r * r * in_c * 3
     }
 }
 
@@ -229,6 +288,46 @@ mod tests {
             assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), cfg);
         }
         assert!(ModelConfig::preset("nope").is_none());
+    }
+
+    #[test]
+    fn mac_counts_match_hand_computed_values() {
+        // The released V (SPEC section 4: "about 21 GMACs"): 3->256 on the pooled 64^2 image,
+        // 3x3 convs 256->512 and 512->512 at 64^2, 512->512 pairs at 32^2, 16^2 and 8^2,
+        // 513->512 3x3 and 512->512 4x4 at 4^2, heads.
+        let v = ModelConfig::preset("official").unwrap().v;
+        let conv = |side: u64, i: u64, o: u64| side * side * 9 * i * o;
+        let expected = 64 * 64 * 3 * 256
+            + conv(64, 256, 512)
+            + conv(64, 512, 512)
+            + 2 * (conv(32, 512, 512) + conv(16, 512, 512) + conv(8, 512, 512))
+            + conv(4, 513, 512)
+            + 16 * 512 * 512
+            + 512 * 129
+            + 3 * (512 * 256 + 256 * 6);
+        assert_eq!(v.macs_per_image(), expected);
+        assert!((20.0e9..22.0e9).contains(&(expected as f64)));
+        // The paper layout also computes the 128^2 block (+14.5 GMACs).
+        let paper = ModelConfig::paper(64).v.macs_per_image() as f64;
+        assert!((34.0e9..36.0e9).contains(&paper), "{paper}");
+
+        let tiny = ModelConfig::tiny();
+        let s = tiny.s.unwrap();
+        let mapping = 2 * 2 * 8 * 8;
+        let adain = |c: u64| 2 * 2 * c * 8;
+        let s3 = 64 * 27 * 16 * 16 + adain(16) + 512 * 27 * (16 * 8 + 8 * 8) + adain(8);
+        let post = 512 * 27 * (8 * 8 + 8 * 8);
+        let proj = 64 * 64 * 32;
+        let s2 = 64 * 9 * (32 * 16 + 16 * 16)
+            + adain(16)
+            + 256 * 9 * (16 * 8 + 8 * 8)
+            + adain(8)
+            + 1024 * 9 * (8 * 8 + 8 * 8)
+            + adain(8);
+        assert_eq!(
+            s.macs_per_image(),
+            mapping + s3 + post + proj + s2 + 1024 * 8 * 3
+        );
     }
 
     #[test]

@@ -92,7 +92,10 @@ fn normalize_plane<T: WithDType>(x: &[T], y: &mut [T]) {
     let n = x.len() as f64;
     let shift = sum / n;
     let var = (sq / n - shift * shift).max(0.);
-    let (mean, inv_std) = (T::from_f64(pivot + shift), T::from_f64(1. / (var + EPS).sqrt()));
+    let (mean, inv_std) = (
+        T::from_f64(pivot + shift),
+        T::from_f64(1. / (var + EPS).sqrt()),
+    );
     let (zero, slope) = (T::from_f64(0.), T::from_f64(SLOPE));
     for (y, &x) in y.iter_mut().zip(x) {
         let v = (x - mean) * inv_std;
