@@ -159,8 +159,9 @@ impl Separable {
             .reshape((b, c, h_out, w_out))
     }
 
-    /// Per (b, c) plane: resample every row along W into a scratch plane, then combine whole
-    /// scratch rows along H (contiguous, vectorisable axpys).
+    /// Per (b, c) plane, one pass along each axis through a scratch plane. The pass along H
+    /// combines whole rows (contiguous, vectorisable axpys); the pass along W gathers, so it
+    /// runs on whichever intermediate map is smaller.
     fn kernel<T: WithDType>(&self, src: &[T], planes: usize) -> Vec<T> {
         let (h_in, w_in) = (self.rows.n_in, self.cols.n_in);
         let (h_out, w_out) = (self.rows.n_out(), self.cols.n_out());
@@ -168,37 +169,69 @@ impl Separable {
         if dst.is_empty() {
             return dst;
         }
-        let typed = |r: &Resampling| -> Vec<(usize, T)> {
-            r.taps.iter().map(|&(i, w)| (i, T::from_f64(w))).collect()
-        };
-        let (row_taps, col_taps) = (typed(&self.rows), typed(&self.cols));
-        let (row_start, col_start) = (&self.rows.start, &self.cols.start);
+        let (rows, cols) = (TypedTaps::new(&self.rows), TypedTaps::new(&self.cols));
+        let h_first = h_out < h_in;
+        let scratch_len = if h_first { h_out * w_in } else { h_in * w_out };
         dst.par_chunks_mut(h_out * w_out)
             .zip(src.par_chunks(h_in * w_in))
             .for_each_init(
-                || vec![T::zero(); h_in * w_out],
+                || vec![T::zero(); scratch_len],
                 |scratch, (out, plane)| {
-                    for (src_row, tmp_row) in plane
-                        .chunks_exact(w_in)
-                        .zip(scratch.chunks_exact_mut(w_out))
-                    {
-                        for (o, t) in tmp_row.iter_mut().enumerate() {
-                            *t = col_taps[col_start[o]..col_start[o + 1]]
-                                .iter()
-                                .fold(T::zero(), |acc, &(i, w)| acc + src_row[i] * w);
-                        }
-                    }
-                    for (o, out_row) in out.chunks_exact_mut(w_out).enumerate() {
-                        for &(i, w) in &row_taps[row_start[o]..row_start[o + 1]] {
-                            let tmp_row = &scratch[i * w_out..(i + 1) * w_out];
-                            for (d, &t) in out_row.iter_mut().zip(tmp_row) {
-                                *d += t * w;
-                            }
-                        }
+                    if h_first {
+                        rows.combine_rows(plane, scratch, w_in);
+                        cols.resample_rows(scratch, w_in, out, w_out);
+                    } else {
+                        cols.resample_rows(plane, w_in, scratch, w_out);
+                        rows.combine_rows(scratch, out, w_out);
                     }
                 },
             );
         dst
+    }
+}
+
+/// A [`Resampling`]'s taps with weights in the kernel's dtype.
+struct TypedTaps<'a, T> {
+    start: &'a [usize],
+    taps: Vec<(usize, T)>,
+}
+
+impl<'a, T: WithDType> TypedTaps<'a, T> {
+    fn new(r: &'a Resampling) -> Self {
+        let taps = r.taps.iter().map(|&(i, w)| (i, T::from_f64(w))).collect();
+        Self {
+            start: &r.start,
+            taps,
+        }
+    }
+
+    fn row(&self, o: usize) -> &[(usize, T)] {
+        &self.taps[self.start[o]..self.start[o + 1]]
+    }
+
+    /// Applies the map along each row: `src` rows of `w_in` to `dst` rows of `w_out`.
+    fn resample_rows(&self, src: &[T], w_in: usize, dst: &mut [T], w_out: usize) {
+        for (src_row, dst_row) in src.chunks_exact(w_in).zip(dst.chunks_exact_mut(w_out)) {
+            for (o, d) in dst_row.iter_mut().enumerate() {
+                *d = self
+                    .row(o)
+                    .iter()
+                    .fold(T::zero(), |acc, &(i, w)| acc + src_row[i] * w);
+            }
+        }
+    }
+
+    /// Applies the map across rows of length `n`: output row `o` is the weighted sum of input
+    /// rows.
+    fn combine_rows(&self, src: &[T], dst: &mut [T], n: usize) {
+        for (o, dst_row) in dst.chunks_exact_mut(n).enumerate() {
+            dst_row.fill(T::zero());
+            for &(i, w) in self.row(o) {
+                for (d, &s) in dst_row.iter_mut().zip(&src[i * n..(i + 1) * n]) {
+                    *d += s * w;
+                }
+            }
+        }
     }
 }
 

@@ -63,8 +63,8 @@ pub fn minibatch_stddev(xs: &Tensor, per_sample: bool) -> Result<Tensor> {
         bail!("minibatch stddev: empty batch")
     }
     let std = if per_sample {
-        // A batch of one has zero variance: sqrt(0 + 1e-8).
-        Tensor::ones((b, 1, h, w), xs.dtype(), xs.device())?.affine(1e-4, 0.0)?
+        // A batch of one has zero variance.
+        Tensor::ones((b, 1, h, w), xs.dtype(), xs.device())?.affine(1e-8f64.sqrt(), 0.0)?
     } else {
         let centered = xs.broadcast_sub(&xs.mean_keepdim(0)?)?;
         let std = (centered.sqr()?.mean_keepdim(0)? + 1e-8)?
@@ -118,7 +118,8 @@ impl AdaIn {
         }
         let gamma_beta = self.style.forward(w)?.unsqueeze(2)?;
         let gamma = gamma_beta.narrow(1, 0, c)?;
-        let beta = gamma_beta.narrow(1, c, c)?;
+        // Contiguous, so the full-size broadcast add takes candle's fast path.
+        let beta = gamma_beta.narrow(1, c, c)?.contiguous()?;
         normalize(&flat, Some(&gamma), Some(&beta))?.reshape(xs.shape())
     }
 }
