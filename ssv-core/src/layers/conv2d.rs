@@ -20,10 +20,22 @@ use candle_core::{
 use candle_nn::{Init, VarBuilder};
 use gemm::Parallelism;
 use rayon::prelude::*;
+use std::borrow::Cow;
 
 /// Stride-1 convolution of `xs` (B, Cin, H, W) with `weight` (Cout, Cin, kh, kw), zero padding
 /// `padding` on every side. Differentiable to any order.
 pub fn conv2d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
+    conv2d_with_algo(xs, weight, padding, Conv2dAlgo::Auto)
+}
+
+/// [`conv2d`] with a chosen CPU algorithm, for benchmarks and tuning; its gradients use the
+/// same one.
+pub fn conv2d_with_algo(
+    xs: &Tensor,
+    weight: &Tensor,
+    padding: usize,
+    algo: Conv2dAlgo,
+) -> Result<Tensor> {
     // Validated here so that the fallback reports the same errors.
     Geom::forward(xs.dims(), weight.dims(), padding)?;
     let fast = xs.device().is_cpu()
@@ -31,25 +43,23 @@ pub fn conv2d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
         && matches!(xs.dtype(), DType::F32 | DType::F64)
         && xs.dtype() == weight.dtype();
     if fast {
-        apply(Kind::Forward, xs, weight, padding)
+        ConvOp::new(Kind::Forward, padding, algo).apply(xs, weight)
     } else {
         xs.conv2d(weight, padding, 1, 1, 1)
     }
 }
 
-/// `d T / d x` for `T = <conv(x, w), g>`: the gradient of [`conv2d`] with respect to its input.
-fn input_grad(grad: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
-    apply(Kind::InputGrad, grad, weight, padding)
-}
-
-/// `d T / d w`: the gradient of [`conv2d`] with respect to its weight.
-fn weight_grad(xs: &Tensor, grad: &Tensor, padding: usize) -> Result<Tensor> {
-    apply(Kind::WeightGrad, xs, grad, padding)
-}
-
-fn apply(kind: Kind, a: &Tensor, b: &Tensor, padding: usize) -> Result<Tensor> {
-    a.contiguous()?
-        .apply_op2(&b.contiguous()?, ConvOp { kind, padding })
+/// How the CPU kernels lay a convolution out as GEMMs (other devices ignore it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Conv2dAlgo {
+    /// [`Conv2dAlgo::Explicit`] when the column matrix is small, else
+    /// [`Conv2dAlgo::Implicit`].
+    #[default]
+    Auto,
+    /// One GEMM over the whole batch with an explicit im2col matrix.
+    Explicit,
+    /// kh*kw GEMMs per image on strided views of the padded input, no im2col.
+    Implicit,
 }
 
 /// Sizes of one convolution, whichever of its three tensors they were read from.
@@ -187,12 +197,40 @@ enum Kind {
     WeightGrad,
 }
 
+#[derive(Debug, Clone, Copy)]
 struct ConvOp {
     kind: Kind,
     padding: usize,
+    algo: Conv2dAlgo,
 }
 
 impl ConvOp {
+    fn new(kind: Kind, padding: usize, algo: Conv2dAlgo) -> Self {
+        Self {
+            kind,
+            padding,
+            algo,
+        }
+    }
+
+    /// The op on (a, b), recorded for backprop.
+    fn apply(self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        a.contiguous()?.apply_op2(&b.contiguous()?, self)
+    }
+
+    /// The same convolution's op of another kind.
+    fn sibling(&self, kind: Kind) -> Self {
+        Self { kind, ..*self }
+    }
+
+    fn explicit(&self, g: &Geom) -> bool {
+        match self.algo {
+            Conv2dAlgo::Auto => g.c_in * g.taps() * g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_ELEMS,
+            Conv2dAlgo::Explicit => true,
+            Conv2dAlgo::Implicit => false,
+        }
+    }
+
     fn geom(&self, a: &[usize], b: &[usize]) -> Result<Geom> {
         match self.kind {
             Kind::Forward => Geom::forward(a, b, self.padding),
@@ -202,14 +240,18 @@ impl ConvOp {
     }
 
     fn run<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
+        let explicit = self.explicit(g);
         match self.kind {
             Kind::Forward => (
-                forward_cpu(g, a, b),
+                forward_cpu(g, a, b, explicit),
                 (g.batch, g.c_out, g.ho(), g.wo()).into(),
             ),
-            Kind::InputGrad => (input_grad_cpu(g, a, b), (g.batch, g.c_in, g.h, g.w).into()),
+            Kind::InputGrad => (
+                input_grad_cpu(g, a, b, explicit),
+                (g.batch, g.c_in, g.h, g.w).into(),
+            ),
             Kind::WeightGrad => (
-                weight_grad_cpu(g, a, b),
+                weight_grad_cpu(g, a, b, explicit),
                 (g.c_out, g.c_in, g.kh, g.kw).into(),
             ),
         }
@@ -260,21 +302,25 @@ impl CustomOp2 for ConvOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         // A leaf constant (the input image, a frozen weight) needs no gradient: skip its gemms.
         let when = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| t.track_op().then(f).transpose();
-        let p = self.padding;
+        let (fwd, dx, dw) = (
+            self.sibling(Kind::Forward),
+            self.sibling(Kind::InputGrad),
+            self.sibling(Kind::WeightGrad),
+        );
         // Every partial of T(x, w, g) is bilinear in the other two arguments, so the partials of
         // one partial are the remaining two with `grad` in the differentiated slot.
         Ok(match self.kind {
             Kind::Forward => (
-                when(a, &|| input_grad(grad, b, p))?,
-                when(b, &|| weight_grad(a, grad, p))?,
+                when(a, &|| dx.apply(grad, b))?,
+                when(b, &|| dw.apply(a, grad))?,
             ),
             Kind::InputGrad => (
-                when(a, &|| apply(Kind::Forward, grad, b, p))?,
-                when(b, &|| weight_grad(grad, a, p))?,
+                when(a, &|| fwd.apply(grad, b))?,
+                when(b, &|| dw.apply(grad, a))?,
             ),
             Kind::WeightGrad => (
-                when(a, &|| input_grad(b, grad, p))?,
-                when(b, &|| apply(Kind::Forward, a, grad, p))?,
+                when(a, &|| dx.apply(b, grad))?,
+                when(b, &|| fwd.apply(a, grad))?,
             ),
         })
     }
@@ -418,74 +464,71 @@ fn pad_into<T: Elem>(
     (hs, ws)
 }
 
-/// A weight tensor (Cout, Cin, kh, kw) as one `rows x cols` matrix per kernel tap: W_tap for
-/// the forward pass, or the flipped, transposed W^T_(kh-1-i, kw-1-j) for the input gradient.
-#[derive(Clone, Copy)]
-struct Taps {
-    rows: usize,
-    cols: usize,
-    rs: usize,
-    cs: usize,
+/// Kernel taps as matrices: tap `(i, j)` is `views[i * kw + j]` into `weight`.
+struct Taps<'a, T> {
+    weight: &'a [T],
+    views: Vec<View>,
     kh: usize,
     kw: usize,
-    flipped: bool,
 }
 
-impl Taps {
-    fn forward(g: &Geom) -> Self {
-        let t = g.taps();
+impl<'a, T> Taps<'a, T> {
+    /// W_(i,j) (Cout x Cin) of a tap-major weight (see [`tap_major`]).
+    fn forward(g: &Geom, tap_major: &'a [T]) -> Self {
+        let plane = g.c_out * g.c_in;
+        let views = (0..g.taps())
+            .map(|t| View::dense(t * plane, g.c_out, g.c_in, g.c_in))
+            .collect();
         Self {
-            rows: g.c_out,
-            cols: g.c_in,
-            rs: g.c_in * t,
-            cs: t,
+            weight: tap_major,
+            views,
             kh: g.kh,
             kw: g.kw,
-            flipped: false,
         }
     }
-    fn transposed_flipped(g: &Geom) -> Self {
-        let t = g.taps();
+
+    /// W_(kh-1-i, kw-1-j)^T (Cin x Cout): correlating the output gradient with the flipped,
+    /// transposed kernel is the adjoint of the forward pass.
+    fn adjoint(g: &Geom, tap_major: &'a [T]) -> Self {
+        let (plane, taps) = (g.c_out * g.c_in, g.taps());
+        let views = (0..taps)
+            .map(|t| View::dense((taps - 1 - t) * plane, g.c_out, g.c_in, g.c_in).t())
+            .collect();
         Self {
-            rows: g.c_in,
-            cols: g.c_out,
-            rs: t,
-            cs: g.c_in * t,
+            weight: tap_major,
+            views,
             kh: g.kh,
             kw: g.kw,
-            flipped: true,
-        }
-    }
-    fn view(&self, i: usize, j: usize) -> View {
-        let tap = if self.flipped {
-            (self.kh - 1 - i) * self.kw + (self.kw - 1 - j)
-        } else {
-            i * self.kw + j
-        };
-        View {
-            offset: tap,
-            rows: self.rows,
-            cols: self.cols,
-            rs: self.rs,
-            cs: self.cs,
         }
     }
 }
 
-/// One image of `out (rows, hs-kh+1, ws-kw+1) = sum_(i,j) Taps(i,j) * shift_(i,j)(pad(src))`,
-/// `src` being (taps.cols, h, w).
+/// (Cout, Cin, kh, kw) -> (kh, kw, Cout, Cin): each tap's matrix contiguous, so that packing it
+/// for gemm reads whole cache lines instead of one value in kh * kw.
+fn tap_major<T: Elem>(g: &Geom, w: &[T]) -> Vec<T> {
+    let (taps, plane) = (g.taps(), g.c_out * g.c_in);
+    let mut out = vec![T::from_f64(0.); w.len()];
+    for (oc, kernel) in w.chunks_exact(taps).enumerate() {
+        for (t, &v) in kernel.iter().enumerate() {
+            out[t * plane + oc] = v;
+        }
+    }
+    out
+}
+
+/// One image of `out (rows, hs-kh+1, ws-kw+1) = sum_(i,j) tap(i,j) * shift_(i,j)(pad(src))`,
+/// `src` being (channels, h, w).
 #[allow(clippy::too_many_arguments)]
 fn correlate_image<T: Elem>(
     src: &[T],
     (h, w): (usize, usize),
     pad: (isize, isize),
-    taps: &Taps,
-    weight: &[T],
+    taps: &Taps<T>,
     out: &mut [T],
     scratch: &mut Scratch<T>,
     par: Parallelism,
 ) {
-    let c = taps.cols;
+    let (rows, c) = (taps.views[0].rows, taps.views[0].cols);
     let (src, hs, ws) = if pad == (0, 0) {
         (src, h, w)
     } else {
@@ -499,21 +542,16 @@ fn correlate_image<T: Elem>(
     let (dst, dst_rs) = if dense {
         (&mut out[..], ho * wo)
     } else {
-        scratch.wide.resize(taps.rows * len, T::from_f64(0.));
+        scratch.wide.resize(rows * len, T::from_f64(0.));
         (&mut scratch.wide[..], len)
     };
     for i in 0..taps.kh {
         for j in 0..taps.kw {
-            let first = i == 0 && j == 0;
+            let t = i * taps.kw + j;
             let shifted = View::dense(i * ws + j, c, len, hs * ws);
-            let dv = View::dense(0, taps.rows, len, dst_rs);
-            matmul(
-                (&mut *dst, dv),
-                (weight, taps.view(i, j)),
-                (src, shifted),
-                !first,
-                par,
-            );
+            let dv = View::dense(0, rows, len, dst_rs);
+            let tap = (taps.weight, taps.views[t]);
+            matmul((&mut *dst, dv), tap, (src, shifted), t > 0, par);
         }
     }
     if !dense {
@@ -542,12 +580,13 @@ impl Split {
     fn per_thread(&self) -> usize {
         self.bulk / self.threads
     }
-    fn rest_parallelism(&self) -> Parallelism {
-        if self.threads > 1 {
-            Parallelism::Rayon(self.threads)
-        } else {
-            Parallelism::None
-        }
+}
+
+/// gemm's own threading, for work that is not split by image.
+fn gemm_threads() -> Parallelism {
+    match rayon::current_num_threads() {
+        0 | 1 => Parallelism::None,
+        n => Parallelism::Rayon(n),
     }
 }
 
@@ -580,60 +619,181 @@ fn per_image<T: Elem>(
         .chunks_exact_mut(out_len)
         .zip(rest_in.chunks_exact(in_len))
     {
-        f(x, o, &mut scratch, split.rest_parallelism())
+        f(x, o, &mut scratch, gemm_threads())
     }
     out
 }
 
-fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
-    let taps = Taps::forward(g);
+/// [`Conv2dAlgo::Auto`] builds column matrices up to this many elements (16 MiB of f32): for small
+/// images one GEMM with K = Cin*kh*kw over every image's columns beats kh*kw thin ones per
+/// image, and it uses the weight in its own layout.
+const EXPLICIT_MAX_ELEMS: usize = 1 << 22;
+
+/// Calls `f(column offset, input offset, len)` for every contiguous run that im2col copies
+/// from the (b, ci) input plane into channel ci's kh*kw rows of the column matrix: row
+/// (ci, i, j), column (b, r, c) holds x[b, ci, r + i - p, c + j - p] (zero outside). Column
+/// offsets are relative to channel ci's rows, input offsets to the plane.
+fn patch_runs(g: &Geom, b: usize, mut f: impl FnMut(usize, usize, usize)) {
+    let (ho, wo, p) = (g.ho(), g.wo(), g.pad);
+    let n = g.batch * ho * wo;
+    for i in 0..g.kh {
+        for j in 0..g.kw {
+            let row = (i * g.kw + j) * n;
+            // Output columns c whose input column c + j - p lies inside the image.
+            let (c0, c1) = (p.saturating_sub(j), wo.min((g.w + p).saturating_sub(j)));
+            if c0 >= c1 {
+                continue;
+            }
+            for r in 0..ho {
+                let Some(y) = (r + i).checked_sub(p).filter(|&y| y < g.h) else {
+                    continue;
+                };
+                f(row + (b * ho + r) * wo + c0, y * g.w + c0 + j - p, c1 - c0);
+            }
+        }
+    }
+}
+
+fn im2col<T: Elem>(g: &Geom, x: &[T]) -> Vec<T> {
+    let (rows, n) = (g.taps(), g.batch * g.ho() * g.wo());
+    let plane = g.h * g.w;
+    let mut col = vec![T::from_f64(0.); g.c_in * rows * n];
+    col.par_chunks_mut(rows * n)
+        .enumerate()
+        .for_each(|(ci, block)| {
+            for b in 0..g.batch {
+                let src = &x[(b * g.c_in + ci) * plane..][..plane];
+                patch_runs(g, b, |o, s, len| {
+                    block[o..o + len].copy_from_slice(&src[s..s + len])
+                });
+            }
+        });
+    col
+}
+
+/// The adjoint of [`im2col`]: every column entry added back onto the input pixel it came from.
+fn col2im<T: Elem>(g: &Geom, col: &[T]) -> Vec<T> {
+    let (rows, n) = (g.taps(), g.batch * g.ho() * g.wo());
+    let plane = g.h * g.w;
+    let mut x = vec![T::from_f64(0.); g.batch * g.c_in * plane];
+    x.par_chunks_mut(plane).enumerate().for_each(|(bc, dst)| {
+        let (b, ci) = (bc / g.c_in, bc % g.c_in);
+        let block = &col[ci * rows * n..][..rows * n];
+        patch_runs(g, b, |o, s, len| {
+            dst[s..s + len]
+                .iter_mut()
+                .zip(&block[o..o + len])
+                .for_each(|(d, &v)| *d += v);
+        });
+    });
+    x
+}
+
+/// (a, b, s) -> (b, a, s), between the batch-major layout of tensors and the channel-major
+/// one of the explicit GEMM's columns.
+fn swap_outer<T: Elem>(v: &[T], (a, b, s): (usize, usize, usize)) -> Cow<'_, [T]> {
+    if a == 1 || b == 1 {
+        return Cow::Borrowed(v);
+    }
+    let mut out = vec![T::from_f64(0.); v.len()];
+    for (k, chunk) in v.chunks_exact(s).enumerate() {
+        let (i, j) = (k / b, k % b);
+        out[(j * a + i) * s..][..s].copy_from_slice(chunk);
+    }
+    Cow::Owned(out)
+}
+
+fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], explicit: bool) -> Vec<T> {
+    let (spatial, k) = (g.ho() * g.wo(), g.c_in * g.taps());
+    if explicit {
+        let n = g.batch * spatial;
+        let (col, mut y) = (im2col(g, x), vec![T::from_f64(0.); g.c_out * n]);
+        let dst = (&mut y[..], View::dense(0, g.c_out, n, n));
+        let lhs = (w, View::dense(0, g.c_out, k, k));
+        matmul(
+            dst,
+            lhs,
+            (&col[..], View::dense(0, k, n, n)),
+            false,
+            gemm_threads(),
+        );
+        return swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned();
+    }
+    let wt = tap_major(g, w);
+    let taps = Taps::forward(g, &wt);
     let pad = (g.pad as isize, g.pad as isize);
     per_image(
         g.batch,
         (x, g.c_in * g.h * g.w),
-        g.c_out * g.ho() * g.wo(),
-        |x, y, s, par| correlate_image(x, (g.h, g.w), pad, &taps, w, y, s, par),
+        g.c_out * spatial,
+        |x, y, s, par| correlate_image(x, (g.h, g.w), pad, &taps, y, s, par),
     )
 }
 
-/// dx = full correlation of the output gradient with the flipped, transposed kernel: pad the
-/// gradient by `k - 1 - p` (a crop when p > k - 1) and run the forward kernel.
-fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T]) -> Vec<T> {
-    let taps = Taps::transposed_flipped(g);
+/// dx: the explicit path's W^T * G then col2im, or else the full correlation of the output
+/// gradient with the flipped, transposed kernel: pad the gradient by `k - 1 - p` (a crop when
+/// p > k - 1) and run the forward kernel.
+fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], explicit: bool) -> Vec<T> {
+    let (ho, wo, k) = (g.ho(), g.wo(), g.c_in * g.taps());
+    if explicit {
+        let n = g.batch * ho * wo;
+        let gy = swap_outer(grad, (g.batch, g.c_out, ho * wo));
+        let mut gcol = vec![T::from_f64(0.); k * n];
+        let dst = (&mut gcol[..], View::dense(0, k, n, n));
+        let lhs = (w, View::dense(0, g.c_out, k, k).t());
+        matmul(
+            dst,
+            lhs,
+            (&gy[..], View::dense(0, g.c_out, n, n)),
+            false,
+            gemm_threads(),
+        );
+        return col2im(g, &gcol);
+    }
+    let wt = tap_major(g, w);
+    let taps = Taps::adjoint(g, &wt);
     let pad = (
         g.kh as isize - 1 - g.pad as isize,
         g.kw as isize - 1 - g.pad as isize,
     );
-    let (ho, wo) = (g.ho(), g.wo());
     per_image(
         g.batch,
         (grad, g.c_out * ho * wo),
         g.c_in * g.h * g.w,
-        |gy, dx, s, par| correlate_image(gy, (ho, wo), pad, &taps, w, dx, s, par),
+        |gy, dx, s, par| correlate_image(gy, (ho, wo), pad, &taps, dx, s, par),
     )
 }
 
-/// dw_tap (Cout x Cin) = sum over images of G (Cout x L) * X_tap^T (L x Cin), where G is the
-/// output gradient spread onto the padded-width grid with zeros in the wrapped columns, so the
-/// same strided view of the padded input serves as in the forward pass.
-fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
+/// dw: the explicit path's G * im2col(x)^T, or else per tap (Cout x Cin) the sum over images
+/// of G (Cout x L) * X_tap^T (L x Cin), with G the output gradient spread onto the
+/// padded-width grid (zeros in the wrapped columns) so that the forward pass's strided view of
+/// the padded input serves again.
+fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], explicit: bool) -> Vec<T> {
     let (hp, wp, ho, wo, taps) = (g.hp(), g.wp(), g.ho(), g.wo(), g.taps());
-    let (in_len, g_len, acc_len) = (
-        g.c_in * g.h * g.w,
-        g.c_out * ho * wo,
-        taps * g.c_out * g.c_in,
-    );
+    if explicit {
+        let (n, k) = (g.batch * ho * wo, g.c_in * taps);
+        let (col, gy) = (im2col(g, x), swap_outer(grad, (g.batch, g.c_out, ho * wo)));
+        let mut gw = vec![T::from_f64(0.); g.c_out * k];
+        let dst = (&mut gw[..], View::dense(0, g.c_out, k, k));
+        let lhs = (&gy[..], View::dense(0, g.c_out, n, n));
+        matmul(
+            dst,
+            lhs,
+            (&col[..], View::dense(0, k, n, n).t()),
+            false,
+            gemm_threads(),
+        );
+        return gw;
+    }
+    let (in_len, g_len) = (g.c_in * g.h * g.w, g.c_out * ho * wo);
+    let acc_len = taps * g.c_out * g.c_in;
     let len = (ho - 1) * wp + wo;
     let image = |x: &[T], gy: &[T], acc: &mut [T], first: bool, s: &mut Scratch<T>, par| {
         let src = if g.pad == 0 {
             x
         } else {
-            pad_into(
-                x,
-                (g.c_in, g.h, g.w),
-                (g.pad as isize, g.pad as isize),
-                &mut s.padded,
-            );
+            let pad = (g.pad as isize, g.pad as isize);
+            pad_into(x, (g.c_in, g.h, g.w), pad, &mut s.padded);
             &s.padded[..]
         };
         let (gmat, g_rs) = if wo == wp {
@@ -651,14 +811,9 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
             for j in 0..g.kw {
                 let t = i * g.kw + j;
                 let dv = View::dense(t * g.c_out * g.c_in, g.c_out, g.c_in, g.c_in);
+                let lhs = (gmat, View::dense(0, g.c_out, len, g_rs));
                 let shifted = View::dense(i * wp + j, g.c_in, len, hp * wp).t();
-                matmul(
-                    (&mut *acc, dv),
-                    (gmat, View::dense(0, g.c_out, len, g_rs)),
-                    (src, shifted),
-                    !first,
-                    par,
-                );
+                matmul((&mut *acc, dv), lhs, (src, shifted), !first, par);
             }
         }
     };
@@ -696,7 +851,7 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
             &mut acc,
             split.bulk == 0 && k == 0,
             &mut s,
-            split.rest_parallelism(),
+            gemm_threads(),
         );
     }
     // (taps, Cout, Cin) -> (Cout, Cin, kh, kw)
@@ -939,6 +1094,8 @@ pub(crate) mod tests {
             .install(f)
     }
 
+    const ALGOS: [Conv2dAlgo; 2] = [Conv2dAlgo::Explicit, Conv2dAlgo::Implicit];
+
     #[test]
     fn forward_matches_naive_loops() {
         let (ci, co, h, w) = (3, 4, 5, 7);
@@ -949,18 +1106,17 @@ pub(crate) mod tests {
                 let x = values(b * ci * h * w, case as u64);
                 let wt = values(co * ci * kh * kw, 100 + case as u64);
                 let (want, shape) = naive_conv(&x, [b, ci, h, w], &wt, [co, ci, kh, kw], p);
-                for dtype in [DType::F64, DType::F32] {
+                for (dtype, algo) in [DType::F64, DType::F32]
+                    .into_iter()
+                    .flat_map(|d| ALGOS.map(|a| (d, a)))
+                {
                     let xt = tensor(&x, &[b, ci, h, w]).to_dtype(dtype).unwrap();
                     let wt = tensor(&wt, &[co, ci, kh, kw]).to_dtype(dtype).unwrap();
-                    let y = in_pool(threads, || conv2d(&xt, &wt, p)).unwrap();
-                    assert_eq!(y.dims(), shape, "shape {kh}x{kw} p{p}");
+                    let y = in_pool(threads, || conv2d_with_algo(&xt, &wt, p, algo)).unwrap();
+                    let what = format!("{dtype:?} {algo:?} {kh}x{kw} p{p} B{b} t{threads}");
+                    assert_eq!(y.dims(), shape, "{what}");
                     let rtol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
-                    assert_close(
-                        &flat(&y),
-                        &want,
-                        rtol,
-                        &format!("{dtype:?} {kh}x{kw} p{p} B{b} t{threads}"),
-                    );
+                    assert_close(&flat(&y), &want, rtol, &what);
                 }
             }
         }
@@ -1000,14 +1156,13 @@ pub(crate) mod tests {
         Var::from_tensor(&tensor(v, shape)).unwrap()
     }
 
-    fn conv_f64(x: &[f64], xs: [usize; 4], w: &[f64], ws: [usize; 4], p: usize) -> Tensor {
-        conv2d(&tensor(x, &xs), &tensor(w, &ws), p).unwrap()
-    }
-
     #[test]
     fn first_gradients_match_finite_differences() {
-        let (b, ci, co, h, w) = (2, 2, 3, 4, 5);
-        for (case, &(kh, kw, p)) in CASES.iter().enumerate() {
+        // B = 3: on 2 threads one image each, then the third with gemm's threads.
+        let (b, ci, co, h, w) = (3, 2, 3, 4, 5);
+        for ((case, &(kh, kw, p)), algo) in
+            CASES.iter().enumerate().flat_map(|c| ALGOS.map(|a| (c, a)))
+        {
             let (xs, ws) = ([b, ci, h, w], [co, ci, kh, kw]);
             let (x0, w0) = (
                 values(b * ci * h * w, case as u64),
@@ -1019,25 +1174,34 @@ pub(crate) mod tests {
                 &values(b * co * ho * wo, 50 + case as u64),
                 &[b, co, ho, wo],
             );
-            let loss = |y: &Tensor| y.sqr().unwrap().mul(&r).unwrap().sum_all().unwrap();
-            let (xv, wv) = (var(&x0, &xs), var(&w0, &ws));
-            let grads = loss(&conv2d(&xv, &wv, p).unwrap()).backward().unwrap();
-            let value = |t: &Tensor| t.to_scalar::<f64>().unwrap();
-            let fd_x = finite_diff(|x| value(&loss(&conv_f64(x, xs, &w0, ws, p))), &x0, 1e-5);
-            let fd_w = finite_diff(|w| value(&loss(&conv_f64(&x0, xs, w, ws, p))), &w0, 1e-5);
-            let what = format!("{kh}x{kw} p{p}");
-            assert_close(
-                &flat(grads.get(&xv).unwrap()),
-                &fd_x,
-                1e-7,
-                &format!("dx {what}"),
-            );
-            assert_close(
-                &flat(grads.get(&wv).unwrap()),
-                &fd_w,
-                1e-7,
-                &format!("dw {what}"),
-            );
+            let loss = |x: &Tensor, w: &Tensor| {
+                let y = conv2d_with_algo(x, w, p, algo).unwrap();
+                y.sqr().unwrap().mul(&r).unwrap().sum_all().unwrap()
+            };
+            let at = |x: &[f64], w: &[f64]| {
+                loss(&tensor(x, &xs), &tensor(w, &ws))
+                    .to_scalar::<f64>()
+                    .unwrap()
+            };
+            let fd_x = finite_diff(|x| at(x, &w0), &x0, 1e-5);
+            let fd_w = finite_diff(|w| at(&x0, w), &w0, 1e-5);
+            for threads in [1, 2] {
+                let (xv, wv) = (var(&x0, &xs), var(&w0, &ws));
+                let grads = in_pool(threads, || loss(&xv, &wv).backward()).unwrap();
+                let what = format!("{algo:?} {kh}x{kw} p{p} t{threads}");
+                assert_close(
+                    &flat(grads.get(&xv).unwrap()),
+                    &fd_x,
+                    1e-7,
+                    &format!("dx {what}"),
+                );
+                assert_close(
+                    &flat(grads.get(&wv).unwrap()),
+                    &fd_w,
+                    1e-7,
+                    &format!("dw {what}"),
+                );
+            }
         }
     }
 
@@ -1048,9 +1212,9 @@ pub(crate) mod tests {
     #[test]
     fn second_gradients_match_finite_differences() {
         let (b, ci, co, h, w) = (2, 2, 2, 5, 4);
-        for (case, &(kh, kw, p)) in [(3, 3, 1), (4, 4, 0), (2, 3, 1), (1, 1, 1)]
-            .iter()
-            .enumerate()
+        let cases = [(3, 3, 1), (4, 4, 0), (2, 3, 1), (1, 1, 1)];
+        for ((case, &(kh, kw, p)), algo) in
+            cases.iter().enumerate().flat_map(|c| ALGOS.map(|a| (c, a)))
         {
             let (xs, ws) = ([b, ci, h, w], [co, ci, kh, kw]);
             let (x0, w0) = (
@@ -1064,15 +1228,16 @@ pub(crate) mod tests {
             );
             // penalty(x, w) = ||dL/dx||^2 + ||dL/dw||^2 with L = sum(r * conv(x, w)^2).
             let penalty = |x: &Var, w: &Var| -> Tensor {
-                let l = conv2d(x, w, p)
-                    .unwrap()
+                let y = conv2d_with_algo(x, w, p, algo).unwrap();
+                let g = y
                     .sqr()
                     .unwrap()
                     .mul(&r)
                     .unwrap()
                     .sum_all()
+                    .unwrap()
+                    .backward()
                     .unwrap();
-                let g = l.backward().unwrap();
                 let gx = g.get(x).unwrap().sqr().unwrap().sum_all().unwrap();
                 (gx + g.get(w).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap()
             };
@@ -1085,7 +1250,7 @@ pub(crate) mod tests {
             };
             let fd_x = finite_diff(|x| at(x, &w0), &x0, 1e-5);
             let fd_w = finite_diff(|w| at(&x0, w), &w0, 1e-5);
-            let what = format!("{kh}x{kw} p{p}");
+            let what = format!("{algo:?} {kh}x{kw} p{p}");
             assert_close(
                 &flat(grads.get(&xv).unwrap()),
                 &fd_x,

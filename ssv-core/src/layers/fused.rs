@@ -56,12 +56,11 @@ impl CustomOp1 for InstanceNormLeakyRelu {
 
 fn normalize_planes<T: WithDType>(x: &[T], plane: usize) -> Vec<T> {
     let mut y = vec![T::from_f64(0.); x.len()];
-    if plane > 0 {
-        // Small planes (the 4x4 and 8x8 stages) are grouped so a task is worth scheduling.
-        let grain = (4096 / plane).max(1);
+    // Small planes (the 4x4 and 8x8 stages) are grouped so a task is worth scheduling.
+    if let Some(grain) = 4096usize.checked_div(plane) {
         y.par_chunks_mut(plane)
             .zip(x.par_chunks(plane))
-            .with_min_len(grain)
+            .with_min_len(grain.max(1))
             .for_each(|(y, x)| normalize_plane(x, y));
     }
     y
@@ -92,7 +91,10 @@ fn normalize_plane<T: WithDType>(x: &[T], y: &mut [T]) {
     let n = x.len() as f64;
     let shift = sum / n;
     let var = (sq / n - shift * shift).max(0.);
-    let (mean, inv_std) = (T::from_f64(pivot + shift), T::from_f64(1. / (var + EPS).sqrt()));
+    let (mean, inv_std) = (
+        T::from_f64(pivot + shift),
+        T::from_f64(1. / (var + EPS).sqrt()),
+    );
     let (zero, slope) = (T::from_f64(0.), T::from_f64(SLOPE));
     for (y, &x) in y.iter_mut().zip(x) {
         let v = (x - mean) * inv_std;
