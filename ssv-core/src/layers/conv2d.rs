@@ -225,7 +225,11 @@ impl ConvOp {
 
     fn explicit(&self, g: &Geom) -> bool {
         match self.algo {
-            Conv2dAlgo::Auto => g.c_in * g.taps() * g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_ELEMS,
+            Conv2dAlgo::Auto => {
+                // A 1x1 unpadded conv already is one GEMM on the input as it lies.
+                let pointwise = g.taps() == 1 && g.pad == 0;
+                !pointwise && g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_COLUMNS
+            }
             Conv2dAlgo::Explicit => true,
             Conv2dAlgo::Implicit => false,
         }
@@ -624,10 +628,13 @@ fn per_image<T: Elem>(
     out
 }
 
-/// [`Conv2dAlgo::Auto`] builds column matrices up to this many elements (16 MiB of f32): for small
-/// images one GEMM with K = Cin*kh*kw over every image's columns beats kh*kw thin ones per
-/// image, and it uses the weight in its own layout.
-const EXPLICIT_MAX_ELEMS: usize = 1 << 22;
+/// [`Conv2dAlgo::Auto`]'s switch, in output pixels over the whole batch. Below it the kh*kw
+/// per-image GEMMs of the implicit path are too thin to pay for their calls, and one GEMM with
+/// K = Cin*kh*kw over all images (using the weight in its own layout) wins; above it the
+/// im2col copy, 1 / (2 Cout) of the work, no longer pays for itself. Measured on V's shapes
+/// (`cargo bench -p ssv-core --bench conv -- algo`): explicit won up to 1024 (16x 8x8,
+/// 1x 32x32), implicit from 2048 on.
+const EXPLICIT_MAX_COLUMNS: usize = 1024;
 
 /// Calls `f(column offset, input offset, len)` for every contiguous run that im2col copies
 /// from the (b, ci) input plane into channel ci's kh*kw rows of the column matrix: row
