@@ -10,16 +10,38 @@
 //! interpolated trilinearly from the eight surrounding voxels; corners outside the volume count
 //! as zero. So R maps output positions to input positions: the content moves by R^T.
 //!
-//! The integer corner is the floor of the position (no gradient); the gradient reaches the
-//! rotation through the fractional interpolation weights, and the volume through eight gathers
-//! on a channels-last copy of it.
+//! The sample positions are a matrix product with R, so the gradient reaches R (and the angles
+//! behind it) through them. The sampling itself, with the integer corner at the floor of the
+//! position and differentiable fractional weights, is a fused CPU custom op for f32 and f64
+//! (one gather pass forward, one scatter pass per input backward); elsewhere it is composed
+//! from candle ops: eight `index_select`s on a channels-last copy of the volume.
 
-use candle_core::{bail, DType, Result, Tensor, D};
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType, D,
+};
+use rayon::prelude::*;
 
 /// Rotates `volume` (B, C, D, H, W) by `rotation` (B, 3, 3): every output voxel at normalized
 /// (x, y, z) samples the input at `R (x, y, z)` trilinearly with zeros outside (PyTorch
 /// `affine_grid` + `grid_sample`, align_corners = false). Differentiable w.r.t. both inputs.
 pub fn rotate_volume(volume: &Tensor, rotation: &Tensor) -> Result<Tensor> {
+    let pos = sample_positions(volume, rotation)?;
+    if volume.device().is_cpu() && matches!(volume.dtype(), DType::F32 | DType::F64) {
+        volume.contiguous()?.apply_op2(&pos, GridSample)
+    } else {
+        sample_with_ops(volume, &pos)
+    }
+}
+
+/// [`rotate_volume`] composed from candle ops (any device and float type); what
+/// [`rotate_volume`] runs where the fused kernel does not.
+pub fn rotate_volume_with_ops(volume: &Tensor, rotation: &Tensor) -> Result<Tensor> {
+    sample_with_ops(volume, &sample_positions(volume, rotation)?)
+}
+
+/// Source positions in voxel units, (B, D * H * W, 3) with columns (ix, iy, iz), contiguous.
+fn sample_positions(volume: &Tensor, rotation: &Tensor) -> Result<Tensor> {
     let (b, c, d, h, w) = volume.dims5()?;
     let dims = rotation.dims();
     if dims != [b, 3, 3] {
@@ -29,24 +51,44 @@ pub fn rotate_volume(volume: &Tensor, rotation: &Tensor) -> Result<Tensor> {
         bail!("rotate_volume: empty volume {:?}", volume.dims());
     }
     let (dtype, dev) = (volume.dtype(), volume.device());
-    let n = d * h * w;
-
-    // Source positions in voxel units, (B, N, 3) with columns (ix, iy, iz): unnormalizing is
-    // affine, i = x' * size / 2 + (size - 1) / 2, so fold it into the grid and the rotation.
-    let grid = normalized_grid(d, h, w)?.to_dtype(dtype)?.to_device(dev)?;
-    let sizes = [w as f64, h as f64, d as f64];
+    // Unnormalizing is affine per axis, i = x' * size / 2 + (size - 1) / 2.
+    let sizes = [w, h, d].map(|s| s as f64);
     let half = Tensor::new(&sizes.map(|s| s / 2.0), dev)?.to_dtype(dtype)?;
     let centre = Tensor::new(&sizes.map(|s| (s - 1.0) / 2.0), dev)?.to_dtype(dtype)?;
-    let pos = grid
+    normalized_grid(d, h, w)?
+        .to_dtype(dtype)?
+        .to_device(dev)?
         .broadcast_matmul(&rotation.to_dtype(dtype)?.transpose(1, 2)?)?
         .broadcast_mul(&half)?
-        .broadcast_add(&centre)?;
+        .broadcast_add(&centre)?
+        .contiguous()
+}
+
+/// Voxel-centre coordinates (x, y, z) in (-1, 1) for every (d, h, w) in row-major order, (N, 3).
+fn normalized_grid(d: usize, h: usize, w: usize) -> Result<Tensor> {
+    let centre = |i: usize, size: usize| (2 * i + 1) as f64 / size as f64 - 1.0;
+    let mut grid = Vec::with_capacity(d * h * w * 3);
+    for z in 0..d {
+        for y in 0..h {
+            for x in 0..w {
+                grid.extend([centre(x, w), centre(y, h), centre(z, d)]);
+            }
+        }
+    }
+    Tensor::from_vec(grid, (d * h * w, 3), &candle_core::Device::Cpu)
+}
+
+/// Trilinear sampling of `volume` at `pos` (B, N, 3) from differentiable candle ops.
+fn sample_with_ops(volume: &Tensor, pos: &Tensor) -> Result<Tensor> {
+    let (b, c, d, h, w) = volume.dims5()?;
+    let (dtype, dev, n) = (volume.dtype(), volume.device(), d * h * w);
     let floor = pos.detach().floor()?;
-    let frac = (&pos - &floor)?;
+    let frac = (pos - &floor)?;
 
     // Per axis and per corner offset (0 or 1): the integer coordinate clamped into the volume
     // (exact in i64 whatever the float type), and the linear weight with the out-of-range mask
     // folded in, so that a corner outside the volume weighs zero.
+    let sizes = [w, h, d];
     let axis = |a: usize| -> Result<[(Tensor, Tensor); 2]> {
         let lo = floor.narrow(D::Minus1, a, 1)?.to_dtype(DType::I64)?;
         let t = frac.narrow(D::Minus1, a, 1)?;
@@ -86,18 +128,293 @@ pub fn rotate_volume(volume: &Tensor, rotation: &Tensor) -> Result<Tensor> {
         .contiguous()
 }
 
-/// Voxel-centre coordinates (x, y, z) in (-1, 1) for every (d, h, w) in row-major order, (N, 3).
-fn normalized_grid(d: usize, h: usize, w: usize) -> Result<Tensor> {
-    let centre = |i: usize, size: usize| (2 * i + 1) as f64 / size as f64 - 1.0;
-    let mut grid = Vec::with_capacity(d * h * w * 3);
-    for z in 0..d {
-        for y in 0..h {
-            for x in 0..w {
-                grid.extend([centre(x, w), centre(y, h), centre(z, d)]);
-            }
+/// The eight trilinear corners of one sample position: flat voxel offsets in a (D, H, W)
+/// plane, weights (zero for corners outside the volume, whose offset is then 0) and the
+/// weights' gradients w.r.t. the position (ix, iy, iz).
+struct Corners {
+    offset: [usize; 8],
+    weight: [f64; 8],
+    grad: [[f64; 3]; 8],
+}
+
+impl Corners {
+    fn new(pos: &[f64; 3], (d, h, w): (usize, usize, usize)) -> Self {
+        // Per axis: (coordinate, weight, d weight / d position) of the lower and upper corner.
+        let axis = |p: f64, size: usize| -> [(usize, f64, f64); 2] {
+            let lo = p.floor();
+            let t = p - lo;
+            let tap = |at: f64, weight: f64, slope: f64| {
+                if at >= 0.0 && at < size as f64 {
+                    (at as usize, weight, slope)
+                } else {
+                    (0, 0.0, 0.0)
+                }
+            };
+            [tap(lo, 1.0 - t, -1.0), tap(lo + 1.0, t, 1.0)]
+        };
+        let (xs, ys, zs) = (axis(pos[0], w), axis(pos[1], h), axis(pos[2], d));
+        let mut corners = Self {
+            offset: [0; 8],
+            weight: [0.0; 8],
+            grad: [[0.0; 3]; 8],
+        };
+        for k in 0..8 {
+            let ((x, wx, sx), (y, wy, sy), (z, wz, sz)) = (xs[k & 1], ys[(k >> 1) & 1], zs[k >> 2]);
+            corners.offset[k] = (z * h + y) * w + x;
+            corners.weight[k] = wx * wy * wz;
+            corners.grad[k] = [sx * wy * wz, wx * sy * wz, wx * wy * sz];
         }
+        corners
     }
-    Tensor::from_vec(grid, (d * h * w, 3), &candle_core::Device::Cpu)
+
+    /// The interpolated value of one channel plane.
+    fn sample<T: WithDType>(&self, plane: &[T]) -> f64 {
+        (0..8)
+            .map(|k| self.weight[k] * plane[self.offset[k]].to_f64())
+            .sum()
+    }
+}
+
+/// (B, C, D, H, W) of a volume-shaped operand.
+fn volume_dims(layout: &Layout) -> Result<(usize, usize, (usize, usize, usize))> {
+    let (b, c, d, h, w) = layout.shape().dims5()?;
+    Ok((b, c, (d, h, w)))
+}
+
+fn contiguous<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        bail!("rotate_volume: grid-sample operands must be contiguous");
+    };
+    Ok(&T::cpu_storage_as_slice(storage)?[start..end])
+}
+
+/// The corners of every sample of batch item `b`; `pos` is (B, N, 3).
+fn batch_corners<T: WithDType>(pos: &[T], b: usize, dims: (usize, usize, usize)) -> Vec<Corners> {
+    let n = dims.0 * dims.1 * dims.2;
+    pos[b * n * 3..(b + 1) * n * 3]
+        .par_chunks(3)
+        .map(|p| Corners::new(&[p[0].to_f64(), p[1].to_f64(), p[2].to_f64()], dims))
+        .collect()
+}
+
+/// Samples `volume` (B, C, D, H, W) at `pos` (B, D * H * W, 3), voxel units.
+struct GridSample;
+
+impl GridSample {
+    fn run<T: WithDType>(
+        vol: &[T],
+        pos: &[T],
+        (b, c, dims): (usize, usize, (usize, usize, usize)),
+    ) -> Vec<T> {
+        let n = dims.0 * dims.1 * dims.2;
+        let mut out = vec![T::zero(); vol.len()];
+        for bi in 0..b {
+            let corners = batch_corners(pos, bi, dims);
+            let range = bi * c * n..(bi + 1) * c * n;
+            out[range.clone()]
+                .par_chunks_mut(n)
+                .zip(vol[range].par_chunks(n))
+                .for_each(|(out, plane)| {
+                    for (o, corners) in out.iter_mut().zip(&corners) {
+                        *o = T::from_f64(corners.sample(plane));
+                    }
+                });
+        }
+        out
+    }
+}
+
+impl CustomOp2 for GridSample {
+    fn name(&self) -> &'static str {
+        "grid-sample-3d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let geometry = volume_dims(l1)?;
+        let out = match s1.dtype() {
+            DType::F32 => CpuStorage::F32(Self::run::<f32>(
+                contiguous(s1, l1)?,
+                contiguous(s2, l2)?,
+                geometry,
+            )),
+            DType::F64 => CpuStorage::F64(Self::run::<f64>(
+                contiguous(s1, l1)?,
+                contiguous(s2, l2)?,
+                geometry,
+            )),
+            dt => bail!("rotate_volume: fused kernel has no {dt:?} version"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        volume: &Tensor,
+        pos: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // candle asks for both gradients even when an input is a constant (a sampled viewpoint
+        // in S's step): skip the pass nobody reads.
+        let grad = grad.contiguous()?;
+        let grad_volume = volume.track_op().then(|| pos.apply_op2(&grad, VolumeGrad));
+        let grad_pos = pos
+            .track_op()
+            .then(|| volume.apply_op3(pos, &grad, PositionGrad));
+        Ok((grad_volume.transpose()?, grad_pos.transpose()?))
+    }
+}
+
+/// d loss / d volume from (pos, d loss / d out): every output scattered back onto its corners.
+/// First order only: its backward is left unsupported, so a second derivative fails loudly.
+struct VolumeGrad;
+
+impl VolumeGrad {
+    fn run<T: WithDType>(
+        pos: &[T],
+        grad: &[T],
+        (b, c, dims): (usize, usize, (usize, usize, usize)),
+    ) -> Vec<T> {
+        let n = dims.0 * dims.1 * dims.2;
+        let mut out = vec![T::zero(); grad.len()];
+        for bi in 0..b {
+            let corners = batch_corners(pos, bi, dims);
+            let range = bi * c * n..(bi + 1) * c * n;
+            out[range.clone()]
+                .par_chunks_mut(n)
+                .zip(grad[range].par_chunks(n))
+                .for_each(|(plane, grad)| {
+                    for (g, corners) in grad.iter().zip(&corners) {
+                        let g = g.to_f64();
+                        for k in 0..8 {
+                            plane[corners.offset[k]] += T::from_f64(corners.weight[k] * g);
+                        }
+                    }
+                });
+        }
+        out
+    }
+}
+
+impl CustomOp2 for VolumeGrad {
+    fn name(&self) -> &'static str {
+        "grid-sample-3d-volume-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let geometry = volume_dims(l2)?;
+        let out = match s2.dtype() {
+            DType::F32 => CpuStorage::F32(Self::run::<f32>(
+                contiguous(s1, l1)?,
+                contiguous(s2, l2)?,
+                geometry,
+            )),
+            DType::F64 => CpuStorage::F64(Self::run::<f64>(
+                contiguous(s1, l1)?,
+                contiguous(s2, l2)?,
+                geometry,
+            )),
+            dt => bail!("rotate_volume: fused kernel has no {dt:?} version"),
+        };
+        Ok((out, l2.shape().clone()))
+    }
+}
+
+/// d loss / d pos from (volume, pos, d loss / d out): the chain rule through the corner weights.
+/// First order only, as [`VolumeGrad`].
+struct PositionGrad;
+
+impl PositionGrad {
+    /// Samples per parallel work item: enough to amortise the walk over all C channel planes.
+    const CHUNK: usize = 256;
+
+    fn run<T: WithDType>(
+        vol: &[T],
+        pos: &[T],
+        grad: &[T],
+        (b, c, dims): (usize, usize, (usize, usize, usize)),
+    ) -> Vec<T> {
+        let n = dims.0 * dims.1 * dims.2;
+        let mut out = vec![T::zero(); pos.len()];
+        for bi in 0..b {
+            let corners = batch_corners(pos, bi, dims);
+            let range = bi * c * n..(bi + 1) * c * n;
+            let (vol, grad) = (&vol[range.clone()], &grad[range]);
+            out[bi * n * 3..(bi + 1) * n * 3]
+                .par_chunks_mut(3 * Self::CHUNK)
+                .zip(corners.par_chunks(Self::CHUNK))
+                .enumerate()
+                .for_each(|(chunk, (out, corners))| {
+                    let first = chunk * Self::CHUNK;
+                    let mut acc = vec![[0.0f64; 3]; corners.len()];
+                    for ci in 0..c {
+                        let plane = &vol[ci * n..(ci + 1) * n];
+                        let grad = &grad[ci * n + first..ci * n + first + corners.len()];
+                        for ((acc, corners), g) in acc.iter_mut().zip(corners).zip(grad) {
+                            let g = g.to_f64();
+                            for k in 0..8 {
+                                let v = g * plane[corners.offset[k]].to_f64();
+                                for (a, s) in acc.iter_mut().zip(corners.grad[k]) {
+                                    *a += s * v;
+                                }
+                            }
+                        }
+                    }
+                    for (out, acc) in out.chunks_mut(3).zip(acc) {
+                        for (o, a) in out.iter_mut().zip(acc) {
+                            *o = T::from_f64(a);
+                        }
+                    }
+                });
+        }
+        out
+    }
+}
+
+impl CustomOp3 for PositionGrad {
+    fn name(&self) -> &'static str {
+        "grid-sample-3d-position-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let geometry = volume_dims(l1)?;
+        let out = match s1.dtype() {
+            DType::F32 => CpuStorage::F32(Self::run::<f32>(
+                contiguous(s1, l1)?,
+                contiguous(s2, l2)?,
+                contiguous(s3, l3)?,
+                geometry,
+            )),
+            DType::F64 => CpuStorage::F64(Self::run::<f64>(
+                contiguous(s1, l1)?,
+                contiguous(s2, l2)?,
+                contiguous(s3, l3)?,
+                geometry,
+            )),
+            dt => bail!("rotate_volume: fused kernel has no {dt:?} version"),
+        };
+        Ok((out, l2.shape().clone()))
+    }
 }
 
 #[cfg(test)]
@@ -136,12 +453,11 @@ mod tests {
     /// affine_grid + grid_sample (align_corners = false, zeros padding) written out in f64.
     /// Also returns how close any sample position came to an integer (a kink of the map).
     fn naive_rotate(volume: &Tensor, rs: &[[[f64; 3]; 3]]) -> (Vec<f64>, f64) {
-        let (b, c, d, h, w) = volume.dims5().unwrap();
+        let (_, c, d, h, w) = volume.dims5().unwrap();
         let v = to_vec(volume);
         let mut out = vec![0.0; v.len()];
         let mut closest = f64::INFINITY;
-        for bi in 0..b {
-            let r = rs[bi];
+        for (bi, r) in rs.iter().enumerate() {
             for (od, oh, ow) in
                 (0..d).flat_map(|z| (0..h).flat_map(move |y| (0..w).map(move |x| (z, y, x))))
             {
@@ -198,17 +514,24 @@ mod tests {
 
     const IDENTITY: [[f64; 3]; 3] = [[1., 0., 0.], [0., 1., 0.], [0., 0., 1.]];
 
+    type Rotate = fn(&Tensor, &Tensor) -> Result<Tensor>;
+    /// The fused CPU kernel and the composition of candle ops that other devices run.
+    const PATHS: [(&str, Rotate); 2] = [("fused", rotate_volume), ("ops", rotate_volume_with_ops)];
+
     #[test]
     fn identity_returns_the_volume() {
         let volume = tensor(&[2, 3, 3, 4, 5], 0.2);
         let rs = batch(&[IDENTITY, IDENTITY]);
-        for dtype in [DType::F64, DType::F32] {
-            let got = rotate_volume(
+        for ((path, rotate), dtype) in PATHS
+            .into_iter()
+            .flat_map(|p| [(p, DType::F64), (p, DType::F32)])
+        {
+            let got = rotate(
                 &volume.to_dtype(dtype).unwrap(),
                 &rs.to_dtype(dtype).unwrap(),
             )
             .unwrap();
-            assert_eq!(got.dims(), volume.dims());
+            assert_eq!(got.dims(), volume.dims(), "{path}");
             assert_close(
                 &to_vec(&got.to_dtype(DType::F64).unwrap()),
                 &to_vec(&volume),
@@ -224,18 +547,6 @@ mod tests {
         // flip the volume along D, then swap the D and W axes.
         let n = 4;
         let volume = tensor(&[1, 2, n, n, n], 0.5);
-        let got = rotate_volume(
-            &volume,
-            &batch(&[rotation(std::f64::consts::FRAC_PI_2, 0.0, 0.0)]),
-        )
-        .unwrap();
-        let flipped = volume
-            .flip(&[2])
-            .unwrap()
-            .transpose(2, 4)
-            .unwrap()
-            .contiguous()
-            .unwrap();
         let v = to_vec(&volume);
         let by_index: Vec<f64> = (0..2 * n * n * n)
             .map(|i| {
@@ -243,28 +554,43 @@ mod tests {
                 v[((c * n + (n - 1 - w)) * n + h) * n + d]
             })
             .collect();
+        let flipped = volume
+            .flip(&[2])
+            .unwrap()
+            .transpose(2, 4)
+            .unwrap()
+            .contiguous()
+            .unwrap();
         assert_close(&to_vec(&flipped), &by_index, 0.0);
-        assert_close(&to_vec(&got), &by_index, 1e-12);
+        let quarter = batch(&[rotation(std::f64::consts::FRAC_PI_2, 0.0, 0.0)]);
+        for (path, rotate) in PATHS {
+            let got = rotate(&volume, &quarter).unwrap();
+            assert!(
+                to_vec(&got)
+                    .iter()
+                    .zip(&by_index)
+                    .all(|(g, w)| (g - w).abs() < 1e-12),
+                "{path}"
+            );
+        }
     }
 
     #[test]
     fn generic_rotation_matches_naive_grid_sample() {
         // Unequal sizes catch swapped axes; the second matrix is not orthogonal and samples
-        // well outside the volume, the third is a plain permutation-like turn.
+        // well outside the volume.
         let volume = tensor(&[3, 2, 3, 4, 5], 0.8);
         let scaled = rotation(-1.1, 0.9, 2.0).map(|row| row.map(|v| 1.3 * v));
         let rs = [rotation(0.7, -0.4, 0.3), scaled, rotation(2.5, 0.2, -1.2)];
         let (want, _) = naive_rotate(&volume, &rs);
-        let got = rotate_volume(&volume, &batch(&rs)).unwrap();
-        assert_close(&to_vec(&got), &want, 1e-13);
-        let got32 = rotate_volume(
-            &volume.to_dtype(DType::F32).unwrap(),
-            &batch(&rs).to_dtype(DType::F32).unwrap(),
-        )
-        .unwrap()
-        .to_dtype(DType::F64)
-        .unwrap();
-        assert_close(&to_vec(&got32), &want, 1e-5);
+        let f32 = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+        for (path, rotate) in PATHS {
+            let got = rotate(&volume, &batch(&rs)).unwrap();
+            assert_close(&to_vec(&got), &want, 1e-13);
+            let got32 = rotate(&f32(&volume), &f32(&batch(&rs))).unwrap();
+            assert_close(&to_vec(&got32.to_dtype(DType::F64).unwrap()), &want, 1e-5);
+            println!("{path} ok");
+        }
     }
 
     /// Gradient of `loss(x)` by central differences in f64.
@@ -284,6 +610,8 @@ mod tests {
 
     #[test]
     fn gradients_match_finite_differences() {
+        // The second rotation sends part of the grid outside the volume, so the masked
+        // corners are exercised too.
         let rs = [rotation(0.7, -0.4, 0.3), rotation(-2.2, 0.5, 1.0)];
         let volume = Var::from_tensor(&tensor(&[2, 2, 3, 4, 5], 1.4)).unwrap();
         let (_, closest) = naive_rotate(&volume, &rs);
@@ -294,34 +622,73 @@ mod tests {
         );
         let matrix = Var::from_tensor(&batch(&rs)).unwrap();
         let g = tensor(volume.dims(), 3.3);
-        let loss = |v: &Tensor, r: &Tensor| {
-            (rotate_volume(v, r).unwrap() * &g)
+        for (path, rotate) in PATHS {
+            let loss =
+                |v: &Tensor, r: &Tensor| (rotate(v, r).unwrap() * &g).unwrap().sum_all().unwrap();
+            let grads = loss(&volume, &matrix).backward().unwrap();
+            let scalar = |t: Tensor| t.to_scalar::<f64>().unwrap();
+            let want_volume = numeric_grad(|v| scalar(loss(v, &matrix)), &volume, 1e-5);
+            let want_matrix = numeric_grad(|r| scalar(loss(&volume, r)), &matrix, 1e-7);
+            assert_close(&to_vec(grads.get(&volume).unwrap()), &want_volume, 1e-8);
+            assert_close(&to_vec(grads.get(&matrix).unwrap()), &want_matrix, 1e-6);
+            println!("{path} ok");
+        }
+    }
+
+    #[test]
+    fn gradient_reaches_the_tracked_input_when_the_other_is_constant() {
+        let (volume, matrix) = (
+            tensor(&[1, 2, 3, 4, 5], 0.9),
+            batch(&[rotation(0.4, 0.3, -0.2)]),
+        );
+        let g = tensor(volume.dims(), 2.1);
+        let grad_of = |v: &Tensor, r: &Tensor, wrt: &Var| {
+            let loss = (rotate_volume(v, r).unwrap() * &g)
                 .unwrap()
                 .sum_all()
-                .unwrap()
+                .unwrap();
+            to_vec(loss.backward().unwrap().get(wrt).unwrap())
         };
-        let grads = loss(&volume, &matrix).backward().unwrap();
-        let scalar = |t: Tensor| t.to_scalar::<f64>().unwrap();
-        let want_volume = numeric_grad(|v| scalar(loss(v, &matrix)), &volume, 1e-5);
-        let want_matrix = numeric_grad(|r| scalar(loss(&volume, r)), &matrix, 1e-7);
-        assert_close(&to_vec(grads.get(&volume).unwrap()), &want_volume, 1e-8);
-        assert_close(&to_vec(grads.get(&matrix).unwrap()), &want_matrix, 1e-6);
+        let (vv, rv) = (
+            Var::from_tensor(&volume).unwrap(),
+            Var::from_tensor(&matrix).unwrap(),
+        );
+        let (both_v, both_r) = (grad_of(&vv, &rv, &vv), grad_of(&vv, &rv, &rv));
+        assert_close(&grad_of(&vv, &matrix, &vv), &both_v, 1e-15);
+        assert_close(&grad_of(&volume, &rv, &rv), &both_r, 1e-15);
+    }
+
+    #[test]
+    fn fused_second_derivative_fails_loudly() {
+        let volume = Var::from_tensor(&tensor(&[1, 1, 2, 3, 4], 0.3)).unwrap();
+        let matrix = Var::from_tensor(&batch(&[rotation(0.3, 0.2, 0.1)])).unwrap();
+        let out = rotate_volume(&volume, &matrix)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grad = out.backward().unwrap().get(&matrix).unwrap().clone();
+        assert!(grad.sqr().unwrap().sum_all().unwrap().backward().is_err());
     }
 
     #[test]
     fn rejects_bad_shapes() {
         let volume = tensor(&[2, 1, 2, 2, 2], 0.0);
-        assert!(
-            rotate_volume(&volume, &batch(&[IDENTITY])).is_err(),
-            "batch mismatch"
-        );
-        assert!(
-            rotate_volume(&volume, &tensor(&[2, 3, 4], 0.0)).is_err(),
-            "not 3x3"
-        );
-        assert!(
-            rotate_volume(&tensor(&[2, 2, 2, 2], 0.0), &batch(&[IDENTITY, IDENTITY])).is_err(),
-            "4D"
-        );
+        for (path, rotate) in PATHS {
+            assert!(
+                rotate(&volume, &batch(&[IDENTITY])).is_err(),
+                "{path}: batch mismatch"
+            );
+            assert!(
+                rotate(&volume, &tensor(&[2, 3, 4], 0.0)).is_err(),
+                "{path}: not 3x3"
+            );
+            let flat = tensor(&[2, 2, 2, 2], 0.0);
+            assert!(
+                rotate(&flat, &batch(&[IDENTITY, IDENTITY])).is_err(),
+                "{path}: 4D"
+            );
+        }
     }
 }

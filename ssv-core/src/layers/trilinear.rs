@@ -19,6 +19,8 @@ use rayon::prelude::*;
 
 const NEAR: f64 = 0.75;
 const FAR: f64 = 0.25;
+/// W first: its stencil has the least vectorisable inner loop, so it runs on the least data.
+const AXES: [usize; 3] = [4, 3, 2];
 
 /// (B, C, D, H, W) -> (B, C, 2D, 2H, 2W), differentiable w.r.t. `xs`.
 pub fn upsample2x(xs: &Tensor) -> Result<Tensor> {
@@ -26,15 +28,19 @@ pub fn upsample2x(xs: &Tensor) -> Result<Tensor> {
     if [b, c, d, h, w].contains(&0) {
         bail!("trilinear upsample2x: empty volume {:?}", xs.dims());
     }
-    // W first: its stencil has the least vectorisable inner loop, so run it on the least data.
-    let axes = [4, 3, 2];
     if xs.device().is_cpu() {
-        axes.into_iter()
+        AXES.into_iter()
             .try_fold(xs.clone(), |t, axis| Stencil::up(axis).apply(&t))
     } else {
-        axes.into_iter()
-            .try_fold(xs.clone(), |t, axis| upsample_axis_ops(&t, axis))
+        upsample2x_with_ops(xs)
     }
+}
+
+/// [`upsample2x`] composed from candle ops (differentiable to any order, any device); what
+/// [`upsample2x`] runs off the CPU, where the custom op has no kernel.
+pub fn upsample2x_with_ops(xs: &Tensor) -> Result<Tensor> {
+    AXES.into_iter()
+        .try_fold(xs.clone(), |t, axis| upsample_axis_ops(&t, axis))
 }
 
 /// The stencil along one axis from differentiable candle ops (any device).
@@ -218,12 +224,6 @@ mod tests {
         out
     }
 
-    fn upsample_with_ops(xs: &Tensor) -> Result<Tensor> {
-        [4, 3, 2]
-            .into_iter()
-            .try_fold(xs.clone(), |t, axis| upsample_axis_ops(&t, axis))
-    }
-
     fn assert_close(got: &[f64], want: &[f64], tol: f64) {
         assert_eq!(got.len(), want.len());
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
@@ -253,7 +253,7 @@ mod tests {
             let x = tensor(&shape, 0.4);
             let want = naive_upsample(&x);
             assert_close(&to_vec(&upsample2x(&x).unwrap()), &want, 1e-14);
-            assert_close(&to_vec(&upsample_with_ops(&x).unwrap()), &want, 1e-14);
+            assert_close(&to_vec(&upsample2x_with_ops(&x).unwrap()), &want, 1e-14);
             let x32 = x.to_dtype(candle_core::DType::F32).unwrap();
             let got32 = upsample2x(&x32)
                 .unwrap()
@@ -296,7 +296,7 @@ mod tests {
         };
         for up in [
             &upsample2x as &dyn Fn(&Tensor) -> Result<Tensor>,
-            &upsample_with_ops,
+            &upsample2x_with_ops,
         ] {
             let grads = loss(up, &x).backward().unwrap();
             let want = numeric_grad(|t| loss(up, t).to_scalar::<f64>().unwrap(), &x);
