@@ -120,7 +120,7 @@ fn bench_trilinear(dev: &Device) -> Result<()> {
 
 fn bench_rotate(dev: &Device) -> Result<()> {
     for c in [64, 256] {
-        println!("rotate_volume (8,{c},16,16,16), grads to volume and angles: fused vs composed candle ops");
+        println!("rotate_volume (8,{c},16,16,16), grads to volume and angles: fused vs candle ops");
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (8, c, 16, 16, 16), dev)?)?;
         let g = Tensor::randn(0f32, 1., (8, c, 16, 16, 16), dev)?;
         let angles = Var::from_tensor(&Tensor::randn(0f32, 1., (8, 1, 1), dev)?)?;

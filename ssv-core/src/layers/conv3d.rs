@@ -22,7 +22,7 @@ pub fn conv3d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
     }
     let p2 = 2 * padding;
     if kd == 0 || kd > d + p2 || kh > h + p2 || kw > w + p2 {
-        bail!("conv3d: kernel {kd}x{kh}x{kw} does not fit the padded input {d}x{h}x{w} (padding {padding})");
+        bail!("conv3d: kernel {kd}x{kh}x{kw} exceeds the input {d}x{h}x{w} padded by {padding}");
     }
     let dout = d + p2 + 1 - kd;
     // Depth-major so that each depth tap is a slab of whole (Cin, H, W) slices.

@@ -175,10 +175,50 @@ impl Corners {
     }
 }
 
-/// (B, C, D, H, W) of a volume-shaped operand.
-fn volume_dims(layout: &Layout) -> Result<(usize, usize, (usize, usize, usize))> {
-    let (b, c, d, h, w) = layout.shape().dims5()?;
-    Ok((b, c, (d, h, w)))
+/// Batch size, channels and spatial size shared by the grid-sample operands, checked.
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    batch: usize,
+    channels: usize,
+    dims: (usize, usize, usize),
+}
+
+impl Geometry {
+    /// From a volume-shaped operand (B, C, D, H, W) and the positions (B, D * H * W, 3).
+    fn new(volume: &Layout, pos: &Layout) -> Result<Self> {
+        let (batch, channels, d, h, w) = volume.shape().dims5()?;
+        if pos.dims() != [batch, d * h * w, 3] {
+            bail!(
+                "rotate_volume: positions {:?} do not fit volume {:?}",
+                pos.dims(),
+                volume.dims()
+            );
+        }
+        Ok(Self {
+            batch,
+            channels,
+            dims: (d, h, w),
+        })
+    }
+
+    fn voxels(&self) -> usize {
+        self.dims.0 * self.dims.1 * self.dims.2
+    }
+
+    /// The corners of every sample of batch item `b`.
+    fn corners<T: WithDType>(&self, pos: &[T], b: usize) -> Vec<Corners> {
+        let n = self.voxels();
+        pos[b * n * 3..(b + 1) * n * 3]
+            .par_chunks(3)
+            .map(|p| Corners::new(&[p[0].to_f64(), p[1].to_f64(), p[2].to_f64()], self.dims))
+            .collect()
+    }
+
+    /// The channel planes of batch item `b` in a volume-shaped buffer.
+    fn planes(&self, b: usize) -> std::ops::Range<usize> {
+        let len = self.channels * self.voxels();
+        b * len..(b + 1) * len
+    }
 }
 
 fn contiguous<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
@@ -188,32 +228,34 @@ fn contiguous<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Res
     Ok(&T::cpu_storage_as_slice(storage)?[start..end])
 }
 
-/// The corners of every sample of batch item `b`; `pos` is (B, N, 3).
-fn batch_corners<T: WithDType>(pos: &[T], b: usize, dims: (usize, usize, usize)) -> Vec<Corners> {
-    let n = dims.0 * dims.1 * dims.2;
-    pos[b * n * 3..(b + 1) * n * 3]
-        .par_chunks(3)
-        .map(|p| Corners::new(&[p[0].to_f64(), p[1].to_f64(), p[2].to_f64()], dims))
-        .collect()
+/// Runs a kernel generic over the float type `$t` on f32 or f64 storage.
+macro_rules! float_kernel {
+    ($dtype:expr, $t:ident => $kernel:expr) => {
+        match $dtype {
+            DType::F32 => {
+                type $t = f32;
+                CpuStorage::F32($kernel)
+            }
+            DType::F64 => {
+                type $t = f64;
+                CpuStorage::F64($kernel)
+            }
+            dt => bail!("rotate_volume: the fused kernel has no {dt:?} version"),
+        }
+    };
 }
 
 /// Samples `volume` (B, C, D, H, W) at `pos` (B, D * H * W, 3), voxel units.
 struct GridSample;
 
 impl GridSample {
-    fn run<T: WithDType>(
-        vol: &[T],
-        pos: &[T],
-        (b, c, dims): (usize, usize, (usize, usize, usize)),
-    ) -> Vec<T> {
-        let n = dims.0 * dims.1 * dims.2;
+    fn run<T: WithDType>(vol: &[T], pos: &[T], geo: Geometry) -> Vec<T> {
         let mut out = vec![T::zero(); vol.len()];
-        for bi in 0..b {
-            let corners = batch_corners(pos, bi, dims);
-            let range = bi * c * n..(bi + 1) * c * n;
-            out[range.clone()]
-                .par_chunks_mut(n)
-                .zip(vol[range].par_chunks(n))
+        for b in 0..geo.batch {
+            let corners = geo.corners(pos, b);
+            out[geo.planes(b)]
+                .par_chunks_mut(geo.voxels())
+                .zip(vol[geo.planes(b)].par_chunks(geo.voxels()))
                 .for_each(|(out, plane)| {
                     for (o, corners) in out.iter_mut().zip(&corners) {
                         *o = T::from_f64(corners.sample(plane));
@@ -236,20 +278,12 @@ impl CustomOp2 for GridSample {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let geometry = volume_dims(l1)?;
-        let out = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(Self::run::<f32>(
-                contiguous(s1, l1)?,
-                contiguous(s2, l2)?,
-                geometry,
-            )),
-            DType::F64 => CpuStorage::F64(Self::run::<f64>(
-                contiguous(s1, l1)?,
-                contiguous(s2, l2)?,
-                geometry,
-            )),
-            dt => bail!("rotate_volume: fused kernel has no {dt:?} version"),
-        };
+        let geo = Geometry::new(l1, l2)?;
+        let out = float_kernel!(s1.dtype(), T => Self::run::<T>(
+            contiguous(s1, l1)?,
+            contiguous(s2, l2)?,
+            geo,
+        ));
         Ok((out, l1.shape().clone()))
     }
 
@@ -276,19 +310,13 @@ impl CustomOp2 for GridSample {
 struct VolumeGrad;
 
 impl VolumeGrad {
-    fn run<T: WithDType>(
-        pos: &[T],
-        grad: &[T],
-        (b, c, dims): (usize, usize, (usize, usize, usize)),
-    ) -> Vec<T> {
-        let n = dims.0 * dims.1 * dims.2;
+    fn run<T: WithDType>(pos: &[T], grad: &[T], geo: Geometry) -> Vec<T> {
         let mut out = vec![T::zero(); grad.len()];
-        for bi in 0..b {
-            let corners = batch_corners(pos, bi, dims);
-            let range = bi * c * n..(bi + 1) * c * n;
-            out[range.clone()]
-                .par_chunks_mut(n)
-                .zip(grad[range].par_chunks(n))
+        for b in 0..geo.batch {
+            let corners = geo.corners(pos, b);
+            out[geo.planes(b)]
+                .par_chunks_mut(geo.voxels())
+                .zip(grad[geo.planes(b)].par_chunks(geo.voxels()))
                 .for_each(|(plane, grad)| {
                     for (g, corners) in grad.iter().zip(&corners) {
                         let g = g.to_f64();
@@ -314,20 +342,12 @@ impl CustomOp2 for VolumeGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let geometry = volume_dims(l2)?;
-        let out = match s2.dtype() {
-            DType::F32 => CpuStorage::F32(Self::run::<f32>(
-                contiguous(s1, l1)?,
-                contiguous(s2, l2)?,
-                geometry,
-            )),
-            DType::F64 => CpuStorage::F64(Self::run::<f64>(
-                contiguous(s1, l1)?,
-                contiguous(s2, l2)?,
-                geometry,
-            )),
-            dt => bail!("rotate_volume: fused kernel has no {dt:?} version"),
-        };
+        let geo = Geometry::new(l2, l1)?;
+        let out = float_kernel!(s2.dtype(), T => Self::run::<T>(
+            contiguous(s1, l1)?,
+            contiguous(s2, l2)?,
+            geo,
+        ));
         Ok((out, l2.shape().clone()))
     }
 }
@@ -337,31 +357,25 @@ impl CustomOp2 for VolumeGrad {
 struct PositionGrad;
 
 impl PositionGrad {
-    /// Samples per parallel work item: enough to amortise the walk over all C channel planes.
+    /// Samples per parallel work item: each walks all C channel planes for its samples.
     const CHUNK: usize = 256;
 
-    fn run<T: WithDType>(
-        vol: &[T],
-        pos: &[T],
-        grad: &[T],
-        (b, c, dims): (usize, usize, (usize, usize, usize)),
-    ) -> Vec<T> {
-        let n = dims.0 * dims.1 * dims.2;
+    fn run<T: WithDType>(vol: &[T], pos: &[T], grad: &[T], geo: Geometry) -> Vec<T> {
+        let n = geo.voxels();
         let mut out = vec![T::zero(); pos.len()];
-        for bi in 0..b {
-            let corners = batch_corners(pos, bi, dims);
-            let range = bi * c * n..(bi + 1) * c * n;
-            let (vol, grad) = (&vol[range.clone()], &grad[range]);
-            out[bi * n * 3..(bi + 1) * n * 3]
+        for b in 0..geo.batch {
+            let corners = geo.corners(pos, b);
+            let (vol, grad) = (&vol[geo.planes(b)], &grad[geo.planes(b)]);
+            out[b * n * 3..(b + 1) * n * 3]
                 .par_chunks_mut(3 * Self::CHUNK)
                 .zip(corners.par_chunks(Self::CHUNK))
                 .enumerate()
                 .for_each(|(chunk, (out, corners))| {
-                    let first = chunk * Self::CHUNK;
+                    let samples = chunk * Self::CHUNK..chunk * Self::CHUNK + corners.len();
                     let mut acc = vec![[0.0f64; 3]; corners.len()];
-                    for ci in 0..c {
-                        let plane = &vol[ci * n..(ci + 1) * n];
-                        let grad = &grad[ci * n + first..ci * n + first + corners.len()];
+                    for c in 0..geo.channels {
+                        let plane = &vol[c * n..(c + 1) * n];
+                        let grad = &grad[c * n..(c + 1) * n][samples.clone()];
                         for ((acc, corners), g) in acc.iter_mut().zip(corners).zip(grad) {
                             let g = g.to_f64();
                             for k in 0..8 {
@@ -397,22 +411,21 @@ impl CustomOp3 for PositionGrad {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let geometry = volume_dims(l1)?;
-        let out = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(Self::run::<f32>(
-                contiguous(s1, l1)?,
-                contiguous(s2, l2)?,
-                contiguous(s3, l3)?,
-                geometry,
-            )),
-            DType::F64 => CpuStorage::F64(Self::run::<f64>(
-                contiguous(s1, l1)?,
-                contiguous(s2, l2)?,
-                contiguous(s3, l3)?,
-                geometry,
-            )),
-            dt => bail!("rotate_volume: fused kernel has no {dt:?} version"),
-        };
+        let geo = Geometry::new(l1, l2)?;
+        if l3.dims() != l1.dims() {
+            bail!(
+                "rotate_volume: gradient {:?} does not fit volume {:?}",
+                l3.dims(),
+                l1.dims()
+            );
+        }
+        let (vol, pos, grad) = (s1, s2, s3);
+        let out = float_kernel!(vol.dtype(), T => Self::run::<T>(
+            contiguous(vol, l1)?,
+            contiguous(pos, l2)?,
+            contiguous(grad, l3)?,
+            geo,
+        ));
         Ok((out, l2.shape().clone()))
     }
 }

@@ -6,7 +6,8 @@
 //! clamped at 0 (and its upper neighbour at n - 1). For a factor of 2 that is a fixed two-tap
 //! stencil along each axis,
 //!
-//! `out[2j] = 0.75 x[j] + 0.25 x[max(j - 1, 0)]`, `out[2j + 1] = 0.75 x[j] + 0.25 x[min(j + 1, n - 1)]`,
+//! `out[2j] = 0.75 x[j] + 0.25 x[max(j - 1, 0)]`,
+//! `out[2j + 1] = 0.75 x[j] + 0.25 x[min(j + 1, n - 1)]`,
 //!
 //! and trilinear interpolation is that stencil applied along W, H and D in turn. candle's own
 //! upsampling ops have no backward, so on the CPU each axis is a custom op whose backward is the
