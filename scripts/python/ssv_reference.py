@@ -130,7 +130,8 @@ def equal_conv2d(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, padding: i
     out = np.zeros((x.shape[0], out_c, ho, wo))
     for i in range(kh):
         for j in range(kw):
-            out += np.einsum("oc,bchw->bohw", w[:, :, i, j], xp[:, :, i : i + ho, j : j + wo])
+            tap = xp[:, :, i : i + ho, j : j + wo]
+            out += np.einsum("oc,bchw->bohw", w[:, :, i, j], tap, optimize=True)
     return out + bias[None, :, None, None]
 
 
