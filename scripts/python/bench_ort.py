@@ -76,34 +76,30 @@ OUTPUTS = ["score", "style"] + [
 def random_weights(v: dict, seed: int) -> dict[str, np.ndarray]:
     """N(0, 1) weights, as the format stores them, and small random biases."""
     rng = np.random.default_rng(seed)
-    return {
-        name: (rng.standard_normal(shape) * (1.0 if name.endswith(".weight") else 0.1)).astype(
-            np.float32
-        )
-        for name, shape in ssv_reference.v_shapes(v).items()
-    }
+    weights = {}
+    for name, shape in ssv_reference.v_shapes(v).items():
+        scale = 1.0 if name.endswith(".weight") else 0.1
+        weights[name] = (scale * rng.standard_normal(shape)).astype(np.float32)
+    return weights
 
 
 def macs_per_image(v: dict) -> int:
     """Multiply-accumulates of one image through the graph `build_graph` makes."""
-    macs = 0
     side = v["resolution"]
-    blocks = list(enumerate(v["block_channels"]))
+    channels = v["block_channels"]
     if v.get("skip_first_block", False):
-        side //= 2
-        macs += 3 * v["block_channels"][0] * side * side
-        blocks = blocks[1:]
-        in_c = v["block_channels"][0]
+        side //= 2  # pooled before the stem
+        in_c, channels = channels[0], channels[1:]
     else:
-        macs += 3 * v["stem_channels"] * side * side
         in_c = v["stem_channels"]
-    for _, c in blocks:
+    macs = 3 * in_c * side * side
+    for c in channels:
         macs += 9 * side * side * (in_c * c + c * c)
         in_c = c
         side //= 2
     f, h = v["final_channels"], v["head_channels"]
     macs += 9 * 16 * (in_c + 1) * f + 16 * f * f
-    macs += f * (1 + v["style_dim"]) + 3 * (f * h + h * 6)
+    macs += f * (1 + v["style_dim"]) + 3 * (f * h + h * (2 + 4))
     return macs
 
 
@@ -265,7 +261,7 @@ def bench(v: dict, weights: dict, batch: int, threads: int, repeats: int, second
             break
     times = []
     start = time.perf_counter()
-    while len(times) < repeats or time.perf_counter() - start < seconds:
+    while len(times) < max(repeats, 2) or time.perf_counter() - start < seconds:
         t0 = time.perf_counter()
         sess.run(OUTPUTS, feed)
         times.append(time.perf_counter() - t0)
