@@ -260,11 +260,12 @@ def bench(v: dict, weights: dict, batch: int, threads: int, repeats: int, second
         if time.perf_counter() - start > 2.0:
             break
     times = []
-    start = time.perf_counter()
+    cpu0, start = time.process_time(), time.perf_counter()
     while len(times) < max(repeats, 2) or time.perf_counter() - start < seconds:
         t0 = time.perf_counter()
         sess.run(OUTPUTS, feed)
         times.append(time.perf_counter() - t0)
+    cpu_share = (time.process_time() - cpu0) / ((time.perf_counter() - start) * threads)
     median = statistics.median(times)
     deciles = statistics.quantiles(times, n=10)
     return {
@@ -278,7 +279,9 @@ def bench(v: dict, weights: dict, batch: int, threads: int, repeats: int, second
         "images_per_s": round(batch / median, 2),
         "gmacs_per_image": round(macs / 1e9, 4),
         "gflops": round(2 * macs * batch / median / 1e9, 1),
-        # On a shared machine: how busy it was, to judge the numbers by.
+        # On a shared machine, how much of its `threads` cores the run got and how busy the
+        # machine was: the numbers to judge the timings by.
+        "cpu_share": round(cpu_share, 2),
         "load_avg_1m": round(os.getloadavg()[0], 2),
     }
 
