@@ -1,1 +1,266 @@
-fn main() {}
+//! `ssv-infer`: viewpoint prediction for image files and folders with a trained SSV viewpoint
+//! network (paper Sec. 3 and 5, SPEC sections 1, 2 and 6), checkpoint info, and a benchmark.
+//!
+//! A thin command line over the `ssv_infer` library: it parses arguments, schedules the work
+//! and reports. Exit status: 0 when every input was predicted, 1 when some input failed (each
+//! gets one `error: PATH: reason` line on stderr), 2 for usage and model errors and when the
+//! PATHs hold no image at all.
+
+use std::io::{self, BufWriter, IsTerminal, Write};
+use std::num::NonZeroUsize;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use ssv_core::config::PRESETS;
+use ssv_core::{Checkpoint, ModelConfig};
+use ssv_infer::info::ModelInfo;
+use ssv_infer::output::{Format, RecordWriter};
+use ssv_infer::{bench, inputs, overlay, pipeline, Predictor};
+
+// glibc's allocator hands large tensor buffers back to the kernel on every free, and the page
+// faults of reallocating them cost about 30% of V's run time (candle-on-cpu notes); mimalloc
+// keeps them. `ssv-infer bench` measures the difference (README of this crate's commit).
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// A progress bar is drawn for more inputs than this (and only on a terminal).
+const PROGRESS_MIN_INPUTS: usize = 32;
+
+#[derive(Parser)]
+#[command(
+    name = "ssv-infer",
+    version,
+    about = "Viewpoint (azimuth, elevation, tilt) of objects in images with an SSV model"
+)]
+struct Cli {
+    /// Threads for decoding and for V's kernels [default: one per core]
+    #[arg(long, global = true, value_name = "N")]
+    threads: Option<NonZeroUsize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Predict the viewpoint of each image: one record per image on stdout, in input order
+    Predict(PredictArgs),
+    /// Describe a checkpoint: config, size, cost, calibration
+    Info(InfoArgs),
+    /// Time V with random weights on random images (preprocessing excluded)
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct PredictArgs {
+    /// The checkpoint (ssv-rs safetensors, or the released VPNet weights)
+    #[arg(long, short, value_name = "M.safetensors")]
+    model: PathBuf,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
+    /// Images per forward pass of V
+    #[arg(long, default_value = "16", value_name = "N")]
+    batch_size: NonZeroUsize,
+    /// Search folders' sub-folders too
+    #[arg(long, short)]
+    recursive: bool,
+    /// Write each image with its pose axes drawn (x red, y green, z blue) as PNG into DIR
+    #[arg(long, value_name = "DIR")]
+    overlay_dir: Option<PathBuf>,
+    /// Add V's raw outputs: score, style code, and per angle log_ccss and sign_logits
+    #[arg(long)]
+    with_head_outputs: bool,
+    /// Image files, or folders of them (jpg jpeg png webp bmp gif tif tiff)
+    #[arg(required = true, value_name = "PATH")]
+    paths: Vec<PathBuf>,
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    #[arg(value_name = "M.safetensors")]
+    model: PathBuf,
+    /// One JSON object instead of text
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
+    preset: String,
+    #[arg(long, default_value = "1", value_name = "B")]
+    batch_size: NonZeroUsize,
+    /// Time to spend on timed batches (after a warm-up)
+    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    seconds: f64,
+    /// One JSON line instead of a table
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        // candle sizes its gemm and conv work by RAYON_NUM_THREADS; the pool runs it. Both
+        // are set before any thread exists.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        if let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(n.get())
+            .build_global()
+        {
+            eprintln!("error: --threads {n}: {e}");
+            return ExitCode::from(2);
+        }
+    }
+    let result = match cli.command {
+        Command::Predict(args) => predict(args),
+        Command::Info(args) => info(args),
+        Command::Bench(args) => run_bench(args),
+    };
+    result.unwrap_or_else(|e| {
+        eprintln!("error: {e:#}");
+        ExitCode::from(2)
+    })
+}
+
+fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
+    let predictor = Predictor::load(&args.model)?;
+    let (inputs, input_errors) = inputs::collect(&args.paths, args.recursive);
+    for e in &input_errors {
+        eprintln!("error: {}: {}", e.path.display(), e.error);
+    }
+    if inputs.is_empty() && input_errors.is_empty() {
+        bail!(
+            "no images in the given paths (folders are searched for {})",
+            inputs::IMAGE_EXTENSIONS.join(" ")
+        );
+    }
+    let overlay_paths = match &args.overlay_dir {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+            overlay::overlay_paths(&inputs, dir)
+        }
+        None => Vec::new(),
+    };
+
+    let style_dim = predictor.config().v.style_dim;
+    let stdout = BufWriter::new(io::stdout().lock());
+    let mut writer = RecordWriter::new(stdout, args.format, args.with_head_outputs, style_dim)?;
+    let bar = progress_bar(inputs.len());
+    let mut failed = input_errors.len();
+    let batch = args.batch_size.get();
+    let batches = pipeline::predict_files(&predictor, &inputs, batch, args.overlay_dir.is_some());
+    for (index, outcomes) in batches.enumerate() {
+        let first = index * batch;
+        let mut overlays = Vec::new();
+        for (i, outcome) in (first..).zip(outcomes) {
+            bar.inc(1);
+            match outcome {
+                Ok(p) => {
+                    let path = inputs[i].path.display().to_string();
+                    if let Err(e) = writer.write(&path, &p.prediction) {
+                        return stdout_failed(e, failed);
+                    }
+                    if let Some(image) = p.image {
+                        overlays.push((i, image, p.prediction.viewpoint()));
+                    }
+                }
+                Err(e) => {
+                    bar.suspend(|| eprintln!("error: {e}"));
+                    failed += 1;
+                }
+            }
+        }
+        if let Err(e) = writer.flush() {
+            return stdout_failed(e, failed);
+        }
+        let overlay_errors: Vec<String> = overlays
+            .into_par_iter()
+            .filter_map(|(i, image, viewpoint)| {
+                let path = &overlay_paths[i];
+                let write = || -> anyhow::Result<()> {
+                    if let Some(parent) = path.parent() {
+                        std::fs::create_dir_all(parent)?;
+                    }
+                    overlay::draw_axes(&image, &viewpoint)
+                        .save_with_format(path, image::ImageFormat::Png)?;
+                    Ok(())
+                };
+                write().err().map(|e| {
+                    format!(
+                        "{}: cannot write the overlay {}: {e:#}",
+                        inputs[i].path.display(),
+                        path.display()
+                    )
+                })
+            })
+            .collect();
+        for e in &overlay_errors {
+            bar.suspend(|| eprintln!("error: {e}"));
+        }
+        failed += overlay_errors.len();
+    }
+    bar.finish_and_clear();
+    Ok(exit_code(failed))
+}
+
+/// A closed stdout (`| head`) ends the run quietly; any other write error is reported.
+fn stdout_failed(e: io::Error, failed: usize) -> anyhow::Result<ExitCode> {
+    if e.kind() == io::ErrorKind::BrokenPipe {
+        return Ok(exit_code(failed));
+    }
+    Err(anyhow::Error::new(e).context("cannot write to stdout"))
+}
+
+fn exit_code(failed: usize) -> ExitCode {
+    ExitCode::from(u8::from(failed > 0))
+}
+
+fn progress_bar(inputs: usize) -> ProgressBar {
+    if inputs <= PROGRESS_MIN_INPUTS || !io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let style = ProgressStyle::with_template("{bar:40} {pos}/{len} images, {per_sec}, eta {eta}")
+        .expect("a valid progress template");
+    ProgressBar::new(inputs as u64).with_style(style)
+}
+
+fn info(args: InfoArgs) -> anyhow::Result<ExitCode> {
+    let checkpoint = Checkpoint::load(&args.model, &candle_core::Device::Cpu)?;
+    let info = ModelInfo::new(&args.model.display().to_string(), &checkpoint)
+        .with_context(|| format!("{}: cannot size the network", args.model.display()))?;
+    let mut out = io::stdout().lock();
+    match args.json {
+        true => writeln!(out, "{}", serde_json::to_string(&info)?)?,
+        false => writeln!(out, "{info}")?,
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
+    if !(args.seconds.is_finite() && args.seconds >= 0.0) {
+        bail!(
+            "--seconds must be a non-negative number, got {}",
+            args.seconds
+        );
+    }
+    let config = ModelConfig::preset(&args.preset).context("unknown preset")?;
+    let checkpoint = bench::random_checkpoint(&config, &candle_core::Device::Cpu)?;
+    let predictor = Predictor::from_checkpoint(checkpoint)?;
+    let report = bench::run(
+        &predictor,
+        args.batch_size.get(),
+        Duration::from_secs_f64(args.seconds),
+    )?;
+    match args.json {
+        true => println!("{}", serde_json::to_string(&report)?),
+        false => println!("{report}"),
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,83 @@
+//! Errors of the predictor library: every one names the file it is about.
+
+use std::fmt;
+use std::path::PathBuf;
+
+use ssv_core::CheckpointError;
+
+/// Why an image could not be read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageErrorKind {
+    /// The file could not be opened or read.
+    Io,
+    /// The content matches no image format (e.g. a text file named `.jpg`).
+    NotAnImage,
+    /// A recognised format, or a feature of one, that this build cannot decode.
+    Unsupported,
+    /// The header or the data is damaged, or the file ends early.
+    Corrupt,
+    /// Over the size limits of [`crate::preprocess::limits`] (a decompression bomb, or just huge).
+    TooLarge,
+}
+
+impl fmt::Display for ImageErrorKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Io => "cannot read",
+            Self::NotAnImage => "not an image",
+            Self::Unsupported => "unsupported image",
+            Self::Corrupt => "corrupt or truncated image",
+            Self::TooLarge => "image too large",
+        })
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum InferError {
+    /// The checkpoint could not be read or does not match its config (the error names the file).
+    /// (Boxed: it is large, and image errors are the common case.)
+    #[error(transparent)]
+    Checkpoint(Box<CheckpointError>),
+    /// The checkpoint was read but V could not be built from it.
+    #[error("{path}: cannot build the viewpoint network: {source}")]
+    Model {
+        path: PathBuf,
+        source: candle_core::Error,
+    },
+    #[error("{path}: {kind}: {detail}")]
+    Image {
+        path: PathBuf,
+        kind: ImageErrorKind,
+        detail: String,
+    },
+    /// The image was read but V failed on it (or on its batch).
+    #[error("{path}: prediction failed: {detail}")]
+    Prediction { path: PathBuf, detail: String },
+}
+
+impl From<CheckpointError> for InferError {
+    fn from(e: CheckpointError) -> Self {
+        Self::Checkpoint(Box::new(e))
+    }
+}
+
+impl InferError {
+    pub(crate) fn image(
+        path: impl Into<PathBuf>,
+        kind: ImageErrorKind,
+        detail: impl fmt::Display,
+    ) -> Self {
+        Self::Image {
+            path: path.into(),
+            kind,
+            detail: detail.to_string(),
+        }
+    }
+
+    pub(crate) fn prediction(path: impl Into<PathBuf>, detail: impl fmt::Display) -> Self {
+        Self::Prediction {
+            path: path.into(),
+            detail: detail.to_string(),
+        }
+    }
+}

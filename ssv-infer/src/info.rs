@@ -1,0 +1,71 @@
+//! `ssv-infer info`: what a checkpoint holds (its config, SPEC section 4; its calibration,
+//! SPEC section 6) and what V costs per image.
+
+use std::fmt;
+
+use serde::Serialize;
+use ssv_core::checkpoint::{prefix, Origin};
+use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
+use ssv_core::{Calibration, Checkpoint, ModelConfig};
+
+use crate::macs::gmacs_per_image;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInfo {
+    pub path: String,
+    /// `ssv` (written by ssv-rs) or `official` (the released VPNet weights).
+    pub origin: &'static str,
+    pub config: ModelConfig,
+    /// Scalars in V.
+    pub parameters: usize,
+    /// Tensors in the file, all parts (V, S, S's EMA, training state).
+    pub tensors: usize,
+    /// Source tensors read but unused by the forward pass (official files).
+    pub ignored_tensors: usize,
+    pub gmacs_per_image: f64,
+    pub calibration: Option<Calibration>,
+}
+
+impl ModelInfo {
+    pub fn new(path: &str, checkpoint: &Checkpoint) -> candle_core::Result<Self> {
+        Ok(Self {
+            path: path.into(),
+            origin: match checkpoint.origin {
+                Origin::Ssv => "ssv",
+                Origin::Official => "official",
+            },
+            config: checkpoint.config.clone(),
+            parameters: parameter_count(&viewpoint_net_shapes(&checkpoint.config.v, prefix::V)?),
+            tensors: checkpoint.tensors.len(),
+            ignored_tensors: checkpoint.ignored.len(),
+            gmacs_per_image: gmacs_per_image(&checkpoint.config.v),
+            calibration: checkpoint.calibration.clone(),
+        })
+    }
+}
+
+impl fmt::Display for ModelInfo {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let r = self.config.v.resolution;
+        writeln!(f, "file:            {}", self.path)?;
+        writeln!(f, "origin:          {}", self.origin)?;
+        writeln!(f, "preset:          {}", self.config.preset)?;
+        writeln!(f, "parameters (V):  {}", self.parameters)?;
+        writeln!(
+            f,
+            "GMACs per image: {:.4} (V at {r}x{r})",
+            self.gmacs_per_image
+        )?;
+        writeln!(f, "tensors:         {}", self.tensors)?;
+        writeln!(f, "ignored tensors: {}", self.ignored_tensors)?;
+        match &self.calibration {
+            None => writeln!(f, "calibration:     none")?,
+            Some(c) => writeln!(f, "calibration:     {}", pretty(c)?)?,
+        }
+        write!(f, "config:          {}", pretty(&self.config)?)
+    }
+}
+
+fn pretty<T: Serialize>(value: &T) -> Result<String, fmt::Error> {
+    serde_json::to_string_pretty(value).map_err(|_| fmt::Error)
+}

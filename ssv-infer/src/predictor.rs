@@ -1,0 +1,214 @@
+//! The predictor: V's inference graph on preprocessed images, its heads decoded into a
+//! viewpoint (SPEC section 2) and calibrated (SPEC section 6).
+
+use std::path::Path;
+
+use candle_core::{Device, Result, Tensor};
+use image::{DynamicImage, RgbImage};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use ssv_core::viewpoint::AngleHead;
+use ssv_core::{Calibration, Checkpoint, ModelConfig, VOutput, Viewpoint, ViewpointNet};
+
+use crate::error::InferError;
+use crate::preprocess;
+
+/// One angle's raw head outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AngleOutputs {
+    /// `(log cos^2, log sin^2)`, a log-softmax.
+    pub log_ccss: [f32; 2],
+    /// Sign-class logits: 0 = (cos >= 0, sin >= 0), 1 = (+, -), 2 = (-, +), 3 = (-, -).
+    pub sign_logits: [f32; 4],
+}
+
+/// Everything V outputs for one image.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeadOutputs {
+    /// The real/fake critic score.
+    pub score: f32,
+    /// The predicted style code.
+    pub style: Vec<f32>,
+    pub azimuth: AngleOutputs,
+    pub elevation: AngleOutputs,
+    pub tilt: AngleOutputs,
+}
+
+/// One image's prediction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Prediction {
+    /// Decoded from V's heads, in V's own frame.
+    pub raw: Viewpoint,
+    /// `raw` mapped by the checkpoint's calibration, when it has one.
+    pub calibrated: Option<Viewpoint>,
+    pub head: HeadOutputs,
+}
+
+impl Prediction {
+    /// The calibrated viewpoint if there is one, else the raw one.
+    pub fn viewpoint(&self) -> Viewpoint {
+        self.calibrated.unwrap_or(self.raw)
+    }
+}
+
+/// A loaded viewpoint network with its calibration.
+#[derive(Debug, Clone)]
+pub struct Predictor {
+    net: ViewpointNet,
+    config: ModelConfig,
+    calibration: Option<Calibration>,
+    device: Device,
+}
+
+impl Predictor {
+    /// Loads a checkpoint (ssv-rs or the released VPNet weights) onto the CPU.
+    pub fn load(path: impl AsRef<Path>) -> std::result::Result<Self, InferError> {
+        Self::load_on(path, &Device::Cpu)
+    }
+
+    /// As [`Self::load`] onto `device`.
+    pub fn load_on(
+        path: impl AsRef<Path>,
+        device: &Device,
+    ) -> std::result::Result<Self, InferError> {
+        let path = path.as_ref();
+        Self::from_checkpoint(Checkpoint::load(path, device)?).map_err(|source| InferError::Model {
+            path: path.into(),
+            source,
+        })
+    }
+
+    /// Builds V from a checkpoint's `v.` tensors, on the device they live on.
+    pub fn from_checkpoint(checkpoint: Checkpoint) -> Result<Self> {
+        let net = checkpoint.viewpoint_net()?;
+        let device = checkpoint
+            .tensors
+            .values()
+            .next()
+            .map_or(Device::Cpu, |t| t.device().clone());
+        Ok(Self {
+            net,
+            config: checkpoint.config,
+            calibration: checkpoint.calibration,
+            device,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    pub fn calibration(&self) -> Option<&Calibration> {
+        self.calibration.as_ref()
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Side of the square images V reads.
+    pub fn resolution(&self) -> u32 {
+        self.config.v.resolution as u32
+    }
+
+    /// The RGB image V sees (see [`preprocess`]): what [`Self::predict_prepared`] takes.
+    pub fn prepare(&self, image: &DynamicImage) -> Result<RgbImage> {
+        preprocess::prepare(image, self.resolution())
+    }
+
+    pub fn predict(&self, image: &DynamicImage) -> Result<Prediction> {
+        let mut predictions = self.predict_batch(std::slice::from_ref(image))?;
+        predictions
+            .pop()
+            .ok_or_else(|| candle_core::Error::Msg("V returned no prediction".into()))
+    }
+
+    /// Predicts a batch at once; preprocessing runs in parallel. Each image's prediction is
+    /// the same as alone (V's inference graph is batch-invariant).
+    pub fn predict_batch(&self, images: &[DynamicImage]) -> Result<Vec<Prediction>> {
+        let prepared = images
+            .par_iter()
+            .map(|image| self.prepare(image))
+            .collect::<Result<Vec<_>>>()?;
+        self.predict_prepared(&prepared)
+    }
+
+    /// Predicts on images already at V's resolution.
+    pub fn predict_prepared(&self, images: &[RgbImage]) -> Result<Vec<Prediction>> {
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let r = self.resolution();
+        if let Some(bad) = images.iter().find(|i| i.dimensions() != (r, r)) {
+            candle_core::bail!(
+                "prepared images must be {r}x{r}, got {}x{}",
+                bad.width(),
+                bad.height()
+            );
+        }
+        self.predict_tensor(&preprocess::to_tensor(images, &self.device)?)
+    }
+
+    /// Predicts on a (B, 3, R, R) tensor of values in [-1, 1].
+    pub fn predict_tensor(&self, images: &Tensor) -> Result<Vec<Prediction>> {
+        let out = self.net.predict(images)?;
+        self.decode(&out)
+    }
+
+    fn decode(&self, out: &VOutput) -> Result<Vec<Prediction>> {
+        let raw = out.heads.decode()?;
+        let score = out.score.to_vec1::<f32>()?;
+        let style = out.style.to_vec2::<f32>()?;
+        let azimuth = angle_outputs(&out.heads.azimuth)?;
+        let elevation = angle_outputs(&out.heads.elevation)?;
+        let tilt = angle_outputs(&out.heads.tilt)?;
+        if [
+            score.len(),
+            style.len(),
+            azimuth.len(),
+            elevation.len(),
+            tilt.len(),
+        ] != [raw.len(); 5]
+        {
+            candle_core::bail!("V's heads disagree on the batch size");
+        }
+        Ok(raw
+            .into_iter()
+            .zip(score)
+            .zip(style)
+            .zip(azimuth.into_iter().zip(elevation).zip(tilt))
+            .map(
+                |(((raw, score), style), ((azimuth, elevation), tilt))| Prediction {
+                    raw,
+                    calibrated: self.calibration.as_ref().map(|c| c.apply(&raw)),
+                    head: HeadOutputs {
+                        score,
+                        style,
+                        azimuth,
+                        elevation,
+                        tilt,
+                    },
+                },
+            )
+            .collect())
+    }
+}
+
+fn angle_outputs(head: &AngleHead) -> Result<Vec<AngleOutputs>> {
+    let log_ccss = head.log_ccss.to_vec2::<f32>()?;
+    let sign = head.sign_logits.to_vec2::<f32>()?;
+    log_ccss
+        .into_iter()
+        .zip(sign)
+        .map(|(l, s)| {
+            Ok(AngleOutputs {
+                log_ccss: l
+                    .try_into()
+                    .map_err(|_| candle_core::Error::Msg("log_ccss must have 2 columns".into()))?,
+                sign_logits: s.try_into().map_err(|_| {
+                    candle_core::Error::Msg("sign_logits must have 4 columns".into())
+                })?,
+            })
+        })
+        .collect()
+}
