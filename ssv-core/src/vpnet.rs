@@ -16,11 +16,14 @@
 //! CPU, and the stddev channel computed as for a batch of one, so that an image's outputs do not
 //! depend on its batch mates.
 
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::config::VConfig;
-use crate::layers::{bilinear, leaky_relu, norm, EqualConv2d, EqualLinear};
+use crate::layers::conv2d::FoldedConv2d;
+use crate::layers::{bilinear, fused, leaky_relu, norm, EqualConv2d, EqualLinear};
 use crate::viewpoint::{AngleHead, ViewpointHeads};
 
 /// Everything V predicts for a batch.
@@ -33,19 +36,9 @@ pub struct VOutput {
     pub heads: ViewpointHeads,
 }
 
-/// Whether a pass builds the training graph or the batch-invariant inference graph.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Mode {
-    Train,
-    Infer,
-}
-
 /// IN -> LReLU, the pair that follows every backbone conv but the last.
-fn norm_act(xs: &Tensor, mode: Mode) -> Result<Tensor> {
-    match mode {
-        Mode::Train => leaky_relu(&norm::instance_norm(xs)?),
-        Mode::Infer => crate::layers::fused::instance_norm_leaky_relu(xs),
-    }
+fn norm_act(xs: &Tensor) -> Result<Tensor> {
+    leaky_relu(&norm::instance_norm(xs)?)
 }
 
 /// [conv3x3 -> IN -> LReLU] x 2 (the x0.5 downsample is applied by the caller).
@@ -63,9 +56,12 @@ impl ConvBlock {
         })
     }
 
-    fn forward(&self, xs: &Tensor, mode: Mode) -> Result<Tensor> {
-        let xs = norm_act(&xs.apply(&self.conv1)?, mode)?;
-        norm_act(&xs.apply(&self.conv2)?, mode)
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        norm_act(&norm_act(&xs.apply(&self.conv1)?)?.apply(&self.conv2)?)
+    }
+
+    fn folded(&self) -> Result<[FoldedConv2d; 2]> {
+        Ok([self.conv1.folded()?, self.conv2.folded()?])
     }
 }
 
@@ -84,10 +80,38 @@ impl FinalBlock {
         })
     }
 
-    fn forward(&self, xs: &Tensor, mode: Mode) -> Result<Tensor> {
-        let xs = norm::minibatch_stddev(xs, mode == Mode::Infer)?;
-        let xs = norm_act(&xs.apply(&self.conv1)?, mode)?;
-        leaky_relu(&xs.apply(&self.conv2)?)?.flatten_from(1)
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let xs = norm::minibatch_stddev(xs, false)?;
+        leaky_relu(&norm_act(&xs.apply(&self.conv1)?)?.apply(&self.conv2)?)?.flatten_from(1)
+    }
+}
+
+/// The backbone's convolutions with the equalized-lr scale folded into detached weights: the
+/// inference graph, where each conv -> IN -> LReLU runs as one fused kernel.
+#[derive(Debug, Clone)]
+struct FoldedBackbone {
+    /// The stem actually computed (the second stem when the first block is skipped).
+    stem: FoldedConv2d,
+    pool_before_stem: bool,
+    blocks: Vec<[FoldedConv2d; 2]>,
+    final_conv1: FoldedConv2d,
+    final_conv2: FoldedConv2d,
+}
+
+impl FoldedBackbone {
+    fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        let mut xs = match self.pool_before_stem {
+            true => bilinear::downsample2x(images)?.apply(&self.stem)?,
+            false => images.apply(&self.stem)?,
+        };
+        for [conv1, conv2] in &self.blocks {
+            let ys = fused::conv2d_instance_norm_leaky_relu(&xs, conv1)?;
+            xs = bilinear::downsample2x(&fused::conv2d_instance_norm_leaky_relu(&ys, conv2)?)?;
+        }
+        // As for a batch of one: an image's outputs must not depend on its batch mates.
+        let xs = norm::minibatch_stddev(&xs, true)?;
+        let xs = fused::conv2d_instance_norm_leaky_relu(&xs, &self.final_conv1)?;
+        leaky_relu(&xs.apply(&self.final_conv2)?)?.flatten_from(1)
     }
 }
 
@@ -131,6 +155,8 @@ pub struct ViewpointNet {
     azimuth: AngleNet,
     elevation: AngleNet,
     tilt: AngleNet,
+    /// Set by [`ViewpointNet::freeze`]; otherwise the inference graph folds on every call.
+    frozen: Option<Arc<FoldedBackbone>>,
 }
 
 impl ViewpointNet {
@@ -165,6 +191,32 @@ impl ViewpointNet {
             azimuth: heads("azimuth")?,
             elevation: heads("elevation")?,
             tilt: heads("tilt")?,
+            frozen: None,
+        })
+    }
+
+    /// Fixes the weights for inference: the folded convolutions of [`Self::predict`] are
+    /// computed once here instead of on every call. Later changes to the variables the net was
+    /// built from are not seen by `predict` (training uses [`Self::forward`], which always
+    /// reads them).
+    pub fn freeze(mut self) -> Result<Self> {
+        self.frozen = Some(Arc::new(self.folded_backbone()?));
+        Ok(self)
+    }
+
+    fn folded_backbone(&self) -> Result<FoldedBackbone> {
+        let skip = usize::from(self.stem_skip.is_some());
+        Ok(FoldedBackbone {
+            stem: self.stem_skip.as_ref().unwrap_or(&self.stem).folded()?,
+            pool_before_stem: self.stem_skip.is_some(),
+            blocks: self
+                .blocks
+                .iter()
+                .skip(skip)
+                .map(ConvBlock::folded)
+                .collect::<Result<_>>()?,
+            final_conv1: self.final_block.conv1.folded()?,
+            final_conv2: self.final_block.conv2.folded()?,
         })
     }
 
@@ -174,29 +226,7 @@ impl ViewpointNet {
 
     /// The training graph: images (B, 3, R, R) in [-1, 1].
     pub fn forward(&self, images: &Tensor) -> Result<VOutput> {
-        self.run(images, Mode::Train)
-    }
-
-    /// The inference graph: batch-invariant and without autograd (inputs must not need
-    /// gradients). Same outputs as [`Self::forward`] on a batch of one.
-    pub fn predict(&self, images: &Tensor) -> Result<VOutput> {
-        self.run(&images.detach(), Mode::Infer)
-    }
-
-    /// The backbone's feature vector (B, final_channels), e.g. for a frozen-feature baseline.
-    pub fn features(&self, images: &Tensor) -> Result<Tensor> {
-        self.backbone(&images.detach(), Mode::Infer)
-    }
-
-    fn backbone(&self, images: &Tensor, mode: Mode) -> Result<Tensor> {
-        let r = self.config.resolution;
-        let (_, c, h, w) = images.dims4()?;
-        if (c, h, w) != (3, r, r) {
-            candle_core::bail!(
-                "V expects images of shape (B, 3, {r}, {r}), got {:?}",
-                images.dims()
-            );
-        }
+        self.check_input(images)?;
         let mut xs = match &self.stem_skip {
             // Both the 1x1 stem and the x0.5 downsample are linear and the stem has no
             // activation, so pooling first gives the same result at a quarter of the cost.
@@ -205,20 +235,44 @@ impl ViewpointNet {
         };
         let skip = usize::from(self.stem_skip.is_some());
         for block in self.blocks.iter().skip(skip) {
-            xs = bilinear::downsample2x(&block.forward(&xs, mode)?)?;
+            xs = bilinear::downsample2x(&block.forward(&xs)?)?;
         }
-        self.final_block.forward(&xs, mode)
+        self.heads(&self.final_block.forward(&xs)?)
     }
 
-    fn run(&self, images: &Tensor, mode: Mode) -> Result<VOutput> {
-        let features = self.backbone(images, mode)?;
+    /// The inference graph: batch-invariant and without autograd (inputs must not need
+    /// gradients). Same outputs as [`Self::forward`] on a batch of one.
+    pub fn predict(&self, images: &Tensor) -> Result<VOutput> {
+        self.heads(&self.features(images)?)
+    }
+
+    /// The backbone's feature vector (B, final_channels) of the inference graph, e.g. for a
+    /// frozen-feature baseline.
+    pub fn features(&self, images: &Tensor) -> Result<Tensor> {
+        self.check_input(images)?;
+        let images = images.detach();
+        match &self.frozen {
+            Some(frozen) => frozen.forward(&images),
+            None => self.folded_backbone()?.forward(&images),
+        }
+    }
+
+    fn check_input(&self, images: &Tensor) -> Result<()> {
+        let r = self.config.resolution;
+        match images.dims() {
+            [_, 3, h, w] if (*h, *w) == (r, r) => Ok(()),
+            dims => candle_core::bail!("V expects images of shape (B, 3, {r}, {r}), got {dims:?}"),
+        }
+    }
+
+    fn heads(&self, features: &Tensor) -> Result<VOutput> {
         Ok(VOutput {
             score: features.apply(&self.score)?.squeeze(1)?,
             style: features.apply(&self.style)?,
             heads: ViewpointHeads {
-                azimuth: self.azimuth.forward(&features)?,
-                elevation: self.elevation.forward(&features)?,
-                tilt: self.tilt.forward(&features)?,
+                azimuth: self.azimuth.forward(features)?,
+                elevation: self.elevation.forward(features)?,
+                tilt: self.tilt.forward(features)?,
             },
         })
     }

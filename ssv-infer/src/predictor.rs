@@ -80,7 +80,7 @@ impl Predictor {
 
     /// Builds V from a checkpoint's `v.` tensors, on the device they live on.
     pub fn from_checkpoint(checkpoint: Checkpoint) -> Result<Self> {
-        let net = checkpoint.viewpoint_net()?;
+        let net = checkpoint.viewpoint_net()?.freeze()?;
         let device = checkpoint
             .tensors
             .values()
