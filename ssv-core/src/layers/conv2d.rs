@@ -451,18 +451,22 @@ fn pad_into<T: Elem>(
         (h as isize + 2 * ph) as usize,
         (w as isize + 2 * pw) as usize,
     );
-    dst.clear();
-    dst.resize(c * hs * ws, T::from_f64(0.));
+    let zero = T::from_f64(0.);
     let (x0, sx0, cols) = (pw.max(0) as usize, (-pw).max(0) as usize, w.min(ws));
+    // Written front to back in one pass: zeros only where the border is.
+    dst.clear();
+    dst.reserve(c * hs * ws);
     for ch in 0..c {
         for y in 0..hs {
-            let sy = y as isize - ph;
-            if sy < 0 || sy >= h as isize {
-                continue;
+            match usize::try_from(y as isize - ph).ok().filter(|&sy| sy < h) {
+                Some(sy) => {
+                    let s = (ch * h + sy) * w + sx0;
+                    dst.extend(std::iter::repeat_n(zero, x0));
+                    dst.extend_from_slice(&src[s..s + cols]);
+                    dst.extend(std::iter::repeat_n(zero, ws - x0 - cols));
+                }
+                None => dst.extend(std::iter::repeat_n(zero, ws)),
             }
-            let s = (ch * h + sy as usize) * w + sx0;
-            let d = (ch * hs + y) * ws + x0;
-            dst[d..d + cols].copy_from_slice(&src[s..s + cols]);
         }
     }
     (hs, ws)
@@ -510,14 +514,10 @@ impl<'a, T> Taps<'a, T> {
 /// (Cout, Cin, kh, kw) -> (kh, kw, Cout, Cin): each tap's matrix contiguous, so that packing it
 /// for gemm reads whole cache lines instead of one value in kh * kw.
 fn tap_major<T: Elem>(g: &Geom, w: &[T]) -> Vec<T> {
-    let (taps, plane) = (g.taps(), g.c_out * g.c_in);
-    let mut out = vec![T::from_f64(0.); w.len()];
-    for (oc, kernel) in w.chunks_exact(taps).enumerate() {
-        for (t, &v) in kernel.iter().enumerate() {
-            out[t * plane + oc] = v;
-        }
-    }
-    out
+    let taps = g.taps();
+    (0..taps)
+        .flat_map(|t| w[t..].iter().step_by(taps).copied())
+        .collect()
 }
 
 /// One image of `out (rows, hs-kh+1, ws-kw+1) = sum_(i,j) tap(i,j) * shift_(i,j)(pad(src))`,

@@ -4,6 +4,7 @@
 
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 use super::activation::leaky_relu;
 use super::conv2d::{conv2d, FoldedConv2d};
@@ -54,52 +55,112 @@ impl CustomOp1 for InstanceNormLeakyRelu {
     }
 }
 
-fn normalize_planes<T: WithDType>(x: &[T], plane: usize) -> Vec<T> {
-    let mut y = vec![T::from_f64(0.); x.len()];
+fn normalize_planes<T: Elem>(x: &[T], plane: usize) -> Vec<T> {
+    let mut y = Vec::with_capacity(x.len());
     // Small planes (the 4x4 and 8x8 stages) are grouped so a task is worth scheduling.
     if let Some(grain) = 4096usize.checked_div(plane) {
-        y.par_chunks_mut(plane)
+        y.spare_capacity_mut()[..x.len()]
+            .par_chunks_mut(plane)
             .zip(x.par_chunks(plane))
             .with_min_len(grain.max(1))
             .for_each(|(y, x)| normalize_plane(x, y));
     }
+    // SAFETY: `x` is a whole number of planes (B * C of them; none when a dimension is 0) and
+    // `normalize_plane` writes every output of its plane.
+    unsafe { y.set_len(x.len()) };
     y
 }
 
-fn normalize_plane<T: WithDType>(x: &[T], y: &mut [T]) {
-    // One pass for both moments: accumulated in f64 and shifted by the first value, so that
-    // E[d^2] - E[d]^2 keeps its digits even when the mean dwarfs the spread; independent lanes
-    // let the loop vectorise.
-    const LANES: usize = 8;
+/// Normalises one (b, c) plane and applies the leaky ReLU, writing all of `y`.
+fn normalize_plane<T: Elem>(x: &[T], y: &mut [MaybeUninit<T>]) {
+    // Both moments in one pass, in f64 and shifted by the first value, so that
+    // E[d^2] - E[d]^2 keeps its digits even when the mean dwarfs the spread.
     let pivot = x.first().map_or(0., |v| v.to_f64());
-    let (mut sum, mut sq) = ([0f64; LANES], [0f64; LANES]);
-    let chunks = x.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for l in 0..LANES {
-            let v = c[l].to_f64() - pivot;
-            sum[l] += v;
-            sq[l] += v * v;
-        }
-    }
-    let (mut sum, mut sq) = (sum.iter().sum::<f64>(), sq.iter().sum::<f64>());
-    for v in tail {
-        let v = v.to_f64() - pivot;
-        sum += v;
-        sq += v * v;
-    }
+    let (sum, sq) = T::shifted_moments(x, pivot);
     let n = x.len() as f64;
     let shift = sum / n;
     let var = (sq / n - shift * shift).max(0.);
-    let (mean, inv_std) = (
-        T::from_f64(pivot + shift),
-        T::from_f64(1. / (var + EPS).sqrt()),
-    );
+    let (mean, inv_std) = (pivot + shift, 1. / (var + EPS).sqrt());
+    let (mean, inv_std) = (T::from_f64(mean), T::from_f64(inv_std));
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has the feature `apply_avx512` is compiled for.
+        return unsafe { apply_avx512(x, y, mean, inv_std) };
+    }
+    apply(x, y, mean, inv_std)
+}
+
+/// `y = leaky_relu((x - mean) * inv_std)`; a map, which the compiler vectorises by itself.
+#[inline(always)]
+fn apply<T: WithDType>(x: &[T], y: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
     let (zero, slope) = (T::from_f64(0.), T::from_f64(SLOPE));
     for (y, &x) in y.iter_mut().zip(x) {
         let v = (x - mean) * inv_std;
-        *y = if v < zero { v * slope } else { v };
+        y.write(if v < zero { v * slope } else { v });
     }
+}
+
+/// [`apply`] compiled for AVX-512: the crate is built for baseline x86-64 (SSE2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn apply_avx512<T: WithDType>(x: &[T], y: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
+    apply(x, y, mean, inv_std)
+}
+
+/// The element types of the fused kernels.
+trait Elem: WithDType {
+    /// `(sum(x - pivot), sum((x - pivot)^2))` in f64.
+    fn shifted_moments(x: &[Self], pivot: f64) -> (f64, f64) {
+        x.iter().fold((0., 0.), |(s, q), v| {
+            let d = v.to_f64() - pivot;
+            (s + d, q + d * d)
+        })
+    }
+}
+
+impl Elem for f64 {}
+
+impl Elem for f32 {
+    fn shifted_moments(x: &[f32], pivot: f64) -> (f64, f64) {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature `moments_avx512` is compiled for.
+            return unsafe { moments_avx512(x, pivot) };
+        }
+        x.iter().fold((0., 0.), |(s, q), &v| {
+            let d = v as f64 - pivot;
+            (s + d, q + d * d)
+        })
+    }
+}
+
+/// f32 moments with f64 accumulators, 16 values per step. The compiler keeps a lane-wise
+/// accumulation like this scalar (it may not reassociate float sums), hence the intrinsics.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn moments_avx512(x: &[f32], pivot: f64) -> (f64, f64) {
+    use std::arch::x86_64::*;
+    let p = _mm512_set1_pd(pivot);
+    let zero = _mm512_setzero_pd();
+    let (mut s, mut q) = ([zero; 2], [zero; 2]);
+    let (chunks, tail) = x.as_chunks::<16>();
+    for c in chunks {
+        for (half, (s, q)) in c.as_chunks::<8>().0.iter().zip(s.iter_mut().zip(&mut q)) {
+            // SAFETY: `half` is 8 readable f32s; loadu has no alignment requirement.
+            let d = _mm512_sub_pd(
+                _mm512_cvtps_pd(unsafe { _mm256_loadu_ps(half.as_ptr()) }),
+                p,
+            );
+            *s = _mm512_add_pd(*s, d);
+            *q = _mm512_fmadd_pd(d, d, *q);
+        }
+    }
+    let (ts, tq) = tail.iter().fold((0., 0.), |(s, q), &v| {
+        let d = v as f64 - pivot;
+        (s + d, q + d * d)
+    });
+    let s = _mm512_reduce_add_pd(_mm512_add_pd(s[0], s[1])) + ts;
+    (s, _mm512_reduce_add_pd(_mm512_add_pd(q[0], q[1])) + tq)
 }
 
 #[cfg(test)]
