@@ -177,7 +177,6 @@ mod tests {
     }
 
     fn lines(format: Format, with_head: bool, records: &[(&str, Prediction)]) -> Vec<String> {
-        // f32 values print in their shortest form (-0.2, not -0.20000000298023224)
         let mut w = RecordWriter::new(Vec::new(), format, with_head, 3).unwrap();
         for (path, p) in records {
             w.write(path, p).unwrap();
@@ -232,6 +231,7 @@ mod tests {
         let head = &v["head"];
         assert_eq!(head["score"], 0.25);
         assert_eq!(head["style"], serde_json::json!([1.0, -0.5, 0.125]));
+        // f32 values print in their shortest form (-0.2, not -0.20000000298023224)
         assert_eq!(
             head["elevation"]["log_ccss"],
             serde_json::json!([-0.2, -4.0])
