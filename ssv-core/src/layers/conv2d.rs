@@ -1,11 +1,14 @@
 //! Stride-1 2D convolution and the equalized-learning-rate conv layer (SPEC section 4; the
 //! convolutions of supplementary Tables 4 and 5).
 //!
-//! On the CPU (f32, f64) the convolution is an implicit GEMM. The input is zero-padded once;
-//! for each kernel tap (i, j) the padded image read from offset `i * Wp + j` already *is* that
-//! tap's (Cin x Ho*Wp) matrix of input columns (rows Hp*Wp apart, columns contiguous), so
-//! `Y += W_tap * X_tap` runs on it directly and no im2col buffer is ever built. Each output row
-//! then carries `kw - 1` wrapped-around columns, which are dropped at the end.
+//! On the CPU (f32, f64) the convolution runs at GEMM speed in one of two layouts:
+//! - implicit (large images): the input is zero-padded once, and for each kernel tap (i, j) the
+//!   padded image read from offset `i * Wp + j` already *is* that tap's (Cin x Ho*Wp) matrix of
+//!   input columns (rows Hp*Wp apart, columns contiguous), so `Y += W_tap * X_tap` runs on it
+//!   directly with no im2col buffer. Output rows carry `kw - 1` wrapped-around columns, dropped
+//!   at the end.
+//! - explicit (small images, where kh*kw thin GEMMs per image would cost more in calls than
+//!   they compute): one im2col matrix over the whole batch and a single GEMM.
 //!
 //! Forward, input gradient and weight gradient are the three partial derivatives of one
 //! trilinear form `T(x, w, g) = <conv(x, w), g>`. Each is a custom op whose backward is
@@ -93,10 +96,7 @@ impl Geom {
     }
 
     fn checked(self) -> Result<Self> {
-        let dims = [
-            self.batch, self.c_in, self.c_out, self.h, self.w, self.kh, self.kw,
-        ];
-        if dims[1..].contains(&0) {
+        if [self.c_in, self.c_out, self.h, self.w, self.kh, self.kw].contains(&0) {
             bail!("conv2d: empty channel, spatial or kernel dimension in {self:?}")
         }
         if self.kh > self.hp() || self.kw > self.wp() {
@@ -245,6 +245,15 @@ impl ConvOp {
 
     fn run<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
         let explicit = self.explicit(g);
+        if g.batch == 0 {
+            // An empty batch: no images to convolve, and a zero weight gradient.
+            let shape: Shape = match self.kind {
+                Kind::Forward => (0, g.c_out, g.ho(), g.wo()).into(),
+                Kind::InputGrad => (0, g.c_in, g.h, g.w).into(),
+                Kind::WeightGrad => (g.c_out, g.c_in, g.kh, g.kw).into(),
+            };
+            return (vec![T::from_f64(0.); shape.elem_count()], shape);
+        }
         match self.kind {
             Kind::Forward => (
                 forward_cpu(g, a, b, explicit),
@@ -1157,6 +1166,22 @@ pub(crate) mod tests {
             conv2d(&x.flatten_all().unwrap(), &w(3, 3), 1).is_err(),
             "rank 1 input"
         );
+    }
+
+    #[test]
+    fn empty_batch_gives_empty_output_and_zero_weight_gradient() {
+        for algo in ALGOS {
+            let x = var(&[], &[0, 3, 4, 4]);
+            let w = var(&values(2 * 3 * 9, 2), &[2, 3, 3, 3]);
+            let y = conv2d_with_algo(&x, &w, 1, algo).unwrap();
+            assert_eq!(y.dims(), &[0, 2, 4, 4]);
+            let grads = y.sum_all().unwrap().backward().unwrap();
+            assert_eq!(
+                flat(grads.get(&w).unwrap()),
+                vec![0.; 2 * 3 * 9],
+                "{algo:?}"
+            );
+        }
     }
 
     fn var(v: &[f64], shape: &[usize]) -> Var {

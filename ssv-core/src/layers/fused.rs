@@ -13,7 +13,8 @@ use super::norm::{instance_norm, EPS};
 const SLOPE: f64 = 0.2;
 
 /// Instance norm without affine (biased variance, eps 1e-5, over every axis after (B, C)),
-/// then leaky ReLU 0.2, in two passes over each (b, c) plane, planes in parallel.
+/// then leaky ReLU 0.2, in two passes over each (b, c) plane, planes in parallel. Inference
+/// only: a backward pass through it on the CPU fails rather than silently dropping gradients.
 pub fn instance_norm_leaky_relu(xs: &Tensor) -> Result<Tensor> {
     if xs.rank() < 3 {
         bail!(
@@ -222,6 +223,12 @@ mod tests {
                 );
             }
         }
+        let v = candle_core::Var::from_tensor(&tensor(&values(8, 1), &[1, 2, 2, 2])).unwrap();
+        let y = instance_norm_leaky_relu(&v).unwrap();
+        assert!(
+            y.sum_all().unwrap().backward().is_err(),
+            "backward must fail loudly"
+        );
         assert!(
             instance_norm_leaky_relu(&tensor(&[1., 2.], &[1, 2])).is_err(),
             "rank 2"
