@@ -1,9 +1,10 @@
 //! Speed of S's 3D layers on the CPU, each beside a reference run in the same process:
 //! conv3d (depth taps stacked into one conv2d) vs the sum of one conv2d per depth tap;
-//! trilinear x2 custom-op stencils vs the same stencil composed from candle ops; and
+//! trilinear x2 as one custom op vs the same stencils composed from candle ops; and
 //! rotate_volume's fused kernel vs its composition of candle ops, at S's sizes.
 //!
-//! `cargo bench -p ssv-core --bench layers3d [-- conv3d|trilinear|rotate]`: medians of repeats.
+//! `cargo bench -p ssv-core --bench layers3d [-- conv3d|trilinear|rotate]`: medians of
+//! alternating repeats; the backward is timed on its own, on a graph built once.
 
 use std::time::Instant;
 
@@ -15,36 +16,65 @@ use ssv_core::layers::trilinear::{upsample2x, upsample2x_with_ops};
 
 const REPS: usize = 9;
 
-/// Median wall time of `f` over `REPS` runs after one warm-up, in ms.
-fn median_ms(mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+fn elapsed_ms(f: &mut impl FnMut() -> Result<()>) -> Result<f64> {
+    let t = Instant::now();
     f()?;
-    let mut ms = (0..REPS)
-        .map(|_| {
-            let t = Instant::now();
-            f().map(|()| t.elapsed().as_secs_f64() * 1e3)
-        })
-        .collect::<Result<Vec<_>>>()?;
-    ms.sort_by(f64::total_cmp);
-    Ok(ms[REPS / 2])
+    Ok(t.elapsed().as_secs_f64() * 1e3)
 }
 
-/// Times an implementation and then its reference on the same inputs.
+fn median(mut ms: Vec<f64>) -> f64 {
+    ms.sort_by(f64::total_cmp);
+    ms[ms.len() / 2]
+}
+
+/// Median time of `f` after one warm-up.
+fn median_of(mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let ms = (0..REPS).map(|_| elapsed_ms(&mut f));
+    Ok(median(ms.collect::<Result<_>>()?))
+}
+
+/// Times an implementation and its reference on the same inputs, alternating runs so that
+/// drifting load on the shared host hits both alike; medians after one warm-up each.
 fn compare(
     label: &str,
-    new: impl FnMut() -> Result<()>,
-    reference: impl FnMut() -> Result<()>,
+    mut new: impl FnMut() -> Result<()>,
+    mut reference: impl FnMut() -> Result<()>,
 ) -> Result<()> {
-    let (new, reference) = (median_ms(new)?, median_ms(reference)?);
+    new()?;
+    reference()?;
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for _ in 0..REPS {
+        a.push(elapsed_ms(&mut new)?);
+        b.push(elapsed_ms(&mut reference)?);
+    }
+    let (new, reference) = (median(a), median(b));
     println!(
-        "  {label:<18} {new:>9.2} ms   reference {reference:>9.2} ms   speed-up {:>5.2}x",
+        "  {label:<9} {new:>9.2} ms   reference {reference:>9.2} ms   speed-up {:>5.2}x",
         reference / new
     );
     Ok(())
 }
 
-/// Runs `f` on `x` and back-propagates a fixed random cotangent.
-fn forward_backward(f: impl Fn(&Tensor) -> Result<Tensor>, x: &Var, g: &Tensor) -> Result<()> {
-    (f(x)? * g)?.sum_all()?.backward().map(drop)
+/// Forward times, then backward times of `sum(out * g)` on a graph built once per side.
+fn compare_op(
+    new: impl Fn() -> Result<Tensor>,
+    reference: impl Fn() -> Result<Tensor>,
+    g: &Tensor,
+) -> Result<()> {
+    compare("forward", || new().map(drop), || reference().map(drop))?;
+    let (loss_new, loss_ref) = ((new()? * g)?.sum_all()?, (reference()? * g)?.sum_all()?);
+    compare(
+        "backward",
+        || loss_new.backward().map(drop),
+        || loss_ref.backward().map(drop),
+    )?;
+    // candle's own backward of the loss (zero-filled accumulators, a broadcast add) is in both.
+    let out = Var::from_tensor(&new()?)?;
+    let harness = (out.as_tensor() * g)?.sum_all()?;
+    let ms = median_of(|| harness.backward().map(drop))?;
+    println!("  (of which the backward of sum(out * g) itself: {ms:.2} ms)");
+    Ok(())
 }
 
 /// The straightforward formulation: one conv2d per depth tap, summed.
@@ -84,38 +114,34 @@ fn bench_conv3d(dev: &Device) -> Result<()> {
     let x = Var::from_tensor(&Tensor::randn(0f32, 1., (b, c, n, n, n), dev)?)?;
     let w = Var::from_tensor(&Tensor::randn(0f32, 0.05, (c, c, 3, 3, 3), dev)?)?;
     let g = Tensor::randn(0f32, 1., (b, c, n, n, n), dev)?;
-    compare(
-        "forward",
-        || conv3d(&x, &w, 1).map(drop),
-        || conv3d_per_tap(&x, &w, 1).map(drop),
-    )?;
-    compare(
-        "forward+backward",
-        || forward_backward(|t| conv3d(t, &w, 1), &x, &g),
-        || forward_backward(|t| conv3d_per_tap(t, &w, 1), &x, &g),
-    )
+    compare_op(|| conv3d(&x, &w, 1), || conv3d_per_tap(&x, &w, 1), &g)
 }
 
 fn bench_trilinear(dev: &Device) -> Result<()> {
     for (c, n) in [(512, 4), (512, 8)] {
-        println!(
-            "trilinear x2 (8,{c},{n},{n},{n}) -> {}^3: stencil custom ops vs composed candle ops",
-            2 * n
-        );
+        let m = 2 * n;
+        println!("trilinear x2 (8,{c},{n},{n},{n}) -> {m}^3: fused custom op vs candle ops");
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (8, c, n, n, n), dev)?)?;
-        let g = Tensor::randn(0f32, 1., (8, c, 2 * n, 2 * n, 2 * n), dev)?;
-        compare(
-            "forward",
-            || upsample2x(&x).map(drop),
-            || upsample2x_with_ops(&x).map(drop),
-        )?;
-        compare(
-            "forward+backward",
-            || forward_backward(upsample2x, &x, &g),
-            || forward_backward(upsample2x_with_ops, &x, &g),
-        )?;
+        let g = Tensor::randn(0f32, 1., (8, c, m, m, m), dev)?;
+        compare_op(|| upsample2x(&x), || upsample2x_with_ops(&x), &g)?;
     }
     Ok(())
+}
+
+/// R_az(a) for angles (B, 1, 1), so that the backward reaches the angles as in training.
+fn r_az(a: &Tensor) -> Result<Tensor> {
+    let (cos, sin) = (a.cos()?, a.sin()?);
+    let (one, zero) = (cos.ones_like()?, cos.zeros_like()?);
+    let rows = [
+        [&cos, &zero, &sin],
+        [&zero, &one, &zero],
+        [&sin.neg()?, &zero, &cos],
+    ];
+    let rows = rows
+        .iter()
+        .map(|row| Tensor::cat(row, 2))
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&rows, 1)
 }
 
 fn bench_rotate(dev: &Device) -> Result<()> {
@@ -124,30 +150,10 @@ fn bench_rotate(dev: &Device) -> Result<()> {
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (8, c, 16, 16, 16), dev)?)?;
         let g = Tensor::randn(0f32, 1., (8, c, 16, 16, 16), dev)?;
         let angles = Var::from_tensor(&Tensor::randn(0f32, 1., (8, 1, 1), dev)?)?;
-        // R_az(a), built from the angle so that the backward reaches it as in training.
-        let r_az = |a: &Tensor| -> Result<Tensor> {
-            let (cos, sin) = (a.cos()?, a.sin()?);
-            let (one, zero) = (cos.ones_like()?, cos.zeros_like()?);
-            let rows = [
-                [&cos, &zero, &sin],
-                [&zero, &one, &zero],
-                [&sin.neg()?, &zero, &cos],
-            ];
-            let rows = rows
-                .iter()
-                .map(|row| Tensor::cat(row, 2))
-                .collect::<Result<Vec<_>>>()?;
-            Tensor::cat(&rows, 1)
-        };
-        compare(
-            "forward",
-            || rotate_volume(&x, &r_az(&angles)?).map(drop),
-            || rotate_volume_with_ops(&x, &r_az(&angles)?).map(drop),
-        )?;
-        compare(
-            "forward+backward",
-            || forward_backward(|t| rotate_volume(t, &r_az(&angles)?), &x, &g),
-            || forward_backward(|t| rotate_volume_with_ops(t, &r_az(&angles)?), &x, &g),
+        compare_op(
+            || rotate_volume(&x, &r_az(&angles)?),
+            || rotate_volume_with_ops(&x, &r_az(&angles)?),
+            &g,
         )?;
     }
     Ok(())

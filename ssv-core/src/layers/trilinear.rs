@@ -10,9 +10,11 @@
 //! `out[2j + 1] = 0.75 x[j] + 0.25 x[min(j + 1, n - 1)]`,
 //!
 //! and trilinear interpolation is that stencil applied along W, H and D in turn. candle's own
-//! upsampling ops have no backward, so on the CPU each axis is a custom op whose backward is the
-//! transposed stencil (and vice versa): the gradient is one cheap pass per axis and is itself
-//! differentiable. Other devices compose the same stencil from candle ops.
+//! upsampling ops have no backward, so on the CPU the whole upsampling is one custom op that
+//! runs the three stencils plane by plane (the intermediates stay in cache), and its backward is
+//! the transposed op, the adjoint stencils in reverse order (and vice versa): the gradient costs
+//! about what the forward does and is itself differentiable. Other devices compose the same
+//! stencils from candle ops.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, WithDType};
@@ -20,18 +22,12 @@ use rayon::prelude::*;
 
 const NEAR: f64 = 0.75;
 const FAR: f64 = 0.25;
-/// W first: its stencil has the least vectorisable inner loop, so it runs on the least data.
-const AXES: [usize; 3] = [4, 3, 2];
 
 /// (B, C, D, H, W) -> (B, C, 2D, 2H, 2W), differentiable w.r.t. `xs`.
 pub fn upsample2x(xs: &Tensor) -> Result<Tensor> {
-    let (b, c, d, h, w) = xs.dims5()?;
-    if [b, c, d, h, w].contains(&0) {
-        bail!("trilinear upsample2x: empty volume {:?}", xs.dims());
-    }
+    check(xs)?;
     if xs.device().is_cpu() {
-        AXES.into_iter()
-            .try_fold(xs.clone(), |t, axis| Stencil::up(axis).apply(&t))
+        Upsample2x { transposed: false }.apply(xs)
     } else {
         upsample2x_with_ops(xs)
     }
@@ -40,8 +36,18 @@ pub fn upsample2x(xs: &Tensor) -> Result<Tensor> {
 /// [`upsample2x`] composed from candle ops (differentiable to any order, any device); what
 /// [`upsample2x`] runs off the CPU, where the custom op has no kernel.
 pub fn upsample2x_with_ops(xs: &Tensor) -> Result<Tensor> {
-    AXES.into_iter()
+    check(xs)?;
+    [4, 3, 2]
+        .into_iter()
         .try_fold(xs.clone(), |t, axis| upsample_axis_ops(&t, axis))
+}
+
+fn check(xs: &Tensor) -> Result<()> {
+    let (b, c, d, h, w) = xs.dims5()?;
+    if [b, c, d, h, w].contains(&0) {
+        bail!("trilinear upsample2x: empty volume {:?}", xs.dims());
+    }
+    Ok(())
 }
 
 /// The stencil along one axis from differentiable candle ops (any device).
@@ -64,112 +70,115 @@ fn upsample_axis_ops(xs: &Tensor, axis: usize) -> Result<Tensor> {
     Tensor::stack(&[even, odd], axis + 1)?.reshape(dims)
 }
 
-/// The x2 stencil along `axis` (n -> 2n) or, with `transposed`, its adjoint (2n -> n).
+/// The stencil along the middle axis of `src` (outer, n, inner) into `dst` (outer, 2n, inner).
+fn stencil<T: WithDType>(src: &[T], dst: &mut [T], n: usize, inner: usize) {
+    let (near, far) = (T::from_f64(NEAR), T::from_f64(FAR));
+    let pairs = src
+        .chunks_exact(n * inner)
+        .zip(dst.chunks_exact_mut(2 * n * inner));
+    for (src, dst) in pairs {
+        let row = |k: usize| &src[k * inner..(k + 1) * inner];
+        for j in 0..n {
+            let (even, odd) = dst[2 * j * inner..(2 * j + 2) * inner].split_at_mut(inner);
+            let (here, prev, next) = (row(j), row(j.saturating_sub(1)), row((j + 1).min(n - 1)));
+            for i in 0..inner {
+                even[i] = near * here[i] + far * prev[i];
+                odd[i] = near * here[i] + far * next[i];
+            }
+        }
+    }
+}
+
+/// The adjoint of [`stencil`]: `src` (outer, 2n, inner) into `dst` (outer, n, inner), every
+/// output scattered back to the two sources it was read from.
+fn stencil_adjoint<T: WithDType>(src: &[T], dst: &mut [T], n: usize, inner: usize) {
+    let (near, far) = (T::from_f64(NEAR), T::from_f64(FAR));
+    dst.fill(T::zero());
+    let pairs = src
+        .chunks_exact(2 * n * inner)
+        .zip(dst.chunks_exact_mut(n * inner));
+    for (src, dst) in pairs {
+        for j in 0..n {
+            let (even, odd) = src[2 * j * inner..(2 * j + 2) * inner].split_at(inner);
+            let (here, prev, next) = (j, j.saturating_sub(1), (j + 1).min(n - 1));
+            for i in 0..inner {
+                dst[here * inner + i] += near * (even[i] + odd[i]);
+                dst[prev * inner + i] += far * even[i];
+                dst[next * inner + i] += far * odd[i];
+            }
+        }
+    }
+}
+
+/// The whole x2 upsampling (B, C, D, H, W) -> (B, C, 2D, 2H, 2W) or, `transposed`, its adjoint.
 #[derive(Debug, Clone, Copy)]
-struct Stencil {
-    axis: usize,
+struct Upsample2x {
     transposed: bool,
 }
 
-impl Stencil {
-    fn up(axis: usize) -> Self {
-        Self {
-            axis,
-            transposed: false,
-        }
-    }
-
+impl Upsample2x {
     fn apply(self, xs: &Tensor) -> Result<Tensor> {
         xs.contiguous()?.apply_op1(self)
     }
 
-    /// The length n of the axis on its short side and the element count of everything after it.
-    fn split(&self, dims: &[usize]) -> Result<(usize, usize)> {
-        let Some(&len) = dims.get(self.axis) else {
-            bail!(
-                "trilinear stencil: axis {} out of range for {dims:?}",
-                self.axis
-            );
-        };
-        let n = if self.transposed { len / 2 } else { len };
-        if n == 0 || (self.transposed && len % 2 != 0) {
-            bail!(
-                "trilinear stencil: bad length {len} on axis {} of {dims:?}",
-                self.axis
-            );
-        }
-        Ok((n, dims[self.axis + 1..].iter().product()))
-    }
-
-    fn run<T: WithDType>(&self, src: &[T], n: usize, inner: usize) -> Vec<T> {
-        let (near, far) = (T::from_f64(NEAR), T::from_f64(FAR));
-        let (short, long) = (n * inner, 2 * n * inner);
-        let prev = |j: usize| j.saturating_sub(1);
-        let next = |j: usize| (j + 1).min(n - 1);
+    /// Runs every (D, H, W) channel plane through the three stencils, W first: its inner loop
+    /// is the least vectorisable, so it gets the least data (and, adjoint, the reverse order).
+    fn run<T: WithDType>(&self, src: &[T], (d, h, w): (usize, usize, usize)) -> Vec<T> {
+        let (small, large) = (d * h * w, 8 * d * h * w);
+        let scratch = || (vec![T::zero(); 2 * small], vec![T::zero(); 4 * small]);
         if !self.transposed {
-            let mut dst = vec![T::zero(); src.len() * 2];
-            dst.par_chunks_mut(long)
-                .zip(src.par_chunks(short))
-                .for_each(|(dst, src)| {
-                    let row = |k: usize| &src[k * inner..(k + 1) * inner];
-                    for j in 0..n {
-                        let (even, odd) =
-                            dst[2 * j * inner..(2 * j + 2) * inner].split_at_mut(inner);
-                        let (here, before, after) = (row(j), row(prev(j)), row(next(j)));
-                        for i in 0..inner {
-                            even[i] = near * here[i] + far * before[i];
-                            odd[i] = near * here[i] + far * after[i];
-                        }
-                    }
-                });
+            let mut dst = vec![T::zero(); src.len() * 8];
+            let planes = dst.par_chunks_mut(large).zip(src.par_chunks(small));
+            planes.for_each_init(scratch, |(a, b), (dst, src)| {
+                stencil(src, a, w, 1);
+                stencil(a, b, h, 2 * w);
+                stencil(b, dst, d, 4 * h * w);
+            });
             dst
         } else {
-            // Scatter every output back to the two sources it was read from.
-            let mut dst = vec![T::zero(); src.len() / 2];
-            dst.par_chunks_mut(short)
-                .zip(src.par_chunks(long))
-                .for_each(|(dst, grad)| {
-                    for j in 0..n {
-                        let (even, odd) = grad[2 * j * inner..(2 * j + 2) * inner].split_at(inner);
-                        let (here, before, after) = (j * inner, prev(j) * inner, next(j) * inner);
-                        for i in 0..inner {
-                            dst[here + i] += near * (even[i] + odd[i]);
-                            dst[before + i] += far * even[i];
-                            dst[after + i] += far * odd[i];
-                        }
-                    }
-                });
+            let mut dst = vec![T::zero(); src.len() / 8];
+            let planes = dst.par_chunks_mut(small).zip(src.par_chunks(large));
+            planes.for_each_init(scratch, |(a, b), (dst, src)| {
+                stencil_adjoint(src, b, d, 4 * h * w);
+                stencil_adjoint(b, a, h, 2 * w);
+                stencil_adjoint(a, dst, w, 1);
+            });
             dst
         }
     }
 }
 
-impl CustomOp1 for Stencil {
+impl CustomOp1 for Upsample2x {
     fn name(&self) -> &'static str {
-        "trilinear-x2-stencil"
+        "trilinear-upsample2x"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let Some((start, end)) = layout.contiguous_offsets() else {
-            bail!("trilinear stencil: input must be contiguous");
+            bail!("trilinear upsample2x: input must be contiguous");
         };
-        let (n, inner) = self.split(layout.dims())?;
-        let out = match storage {
-            CpuStorage::F32(v) => CpuStorage::F32(self.run(&v[start..end], n, inner)),
-            CpuStorage::F64(v) => CpuStorage::F64(self.run(&v[start..end], n, inner)),
-            CpuStorage::F16(v) => CpuStorage::F16(self.run(&v[start..end], n, inner)),
-            CpuStorage::BF16(v) => CpuStorage::BF16(self.run(&v[start..end], n, inner)),
-            s => bail!("trilinear stencil: unsupported dtype {:?}", s.dtype()),
+        let (b, c, d, h, w) = layout.shape().dims5()?;
+        let (small, out) = if self.transposed {
+            if d % 2 != 0 || h % 2 != 0 || w % 2 != 0 {
+                bail!("trilinear upsample2x adjoint: odd size {:?}", layout.dims());
+            }
+            ((d / 2, h / 2, w / 2), (b, c, d / 2, h / 2, w / 2))
+        } else {
+            ((d, h, w), (b, c, 2 * d, 2 * h, 2 * w))
         };
-        let mut dims = layout.dims().to_vec();
-        dims[self.axis] = if self.transposed { n } else { 2 * n };
-        Ok((out, Shape::from(dims)))
+        let out_storage = match storage {
+            CpuStorage::F32(v) => CpuStorage::F32(self.run(&v[start..end], small)),
+            CpuStorage::F64(v) => CpuStorage::F64(self.run(&v[start..end], small)),
+            CpuStorage::F16(v) => CpuStorage::F16(self.run(&v[start..end], small)),
+            CpuStorage::BF16(v) => CpuStorage::BF16(self.run(&v[start..end], small)),
+            s => bail!("trilinear upsample2x: unsupported dtype {:?}", s.dtype()),
+        };
+        Ok((out_storage, Shape::from(out)))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let adjoint = Self {
             transposed: !self.transposed,
-            ..*self
         };
         Ok(Some(adjoint.apply(grad)?))
     }
