@@ -1,11 +1,11 @@
 //! 3D convolution (stride 1) and its equalized-learning-rate layer, for S's volume blocks
 //! (SPEC section 4, supplementary Table 5).
 //!
-//! candle has no conv3d. A k-deep 3D kernel sees, at output depth z, the input slices
-//! z..z+k; stacking those slices along the channel axis turns the 3D convolution into one 2D
-//! convolution with `k * Cin` input channels per output slice, i.e. exactly the 3D im2col, so
-//! the work lands in a single large matrix multiply inside [`conv2d`] and inherits its
-//! gradients (to any order).
+//! candle has no conv3d. A kd-deep 3D kernel sees, at output depth z, the input slices
+//! z..z+kd; stacking those slices along the channel axis turns the 3D convolution into one 2D
+//! convolution with `kd * Cin` input channels over every output slice: one [`conv2d`] call
+//! with a kd-times deeper reduction instead of kd calls and kd - 1 sums of their outputs. It
+//! inherits [`conv2d`]'s gradients (to any order).
 
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -21,8 +21,10 @@ pub fn conv3d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
         bail!("conv3d: input has {cin} channels but the weight expects {wcin}");
     }
     let p2 = 2 * padding;
-    if kd == 0 || kd > d + p2 || kh > h + p2 || kw > w + p2 {
-        bail!("conv3d: kernel {kd}x{kh}x{kw} exceeds the input {d}x{h}x{w} padded by {padding}");
+    if [kd, kh, kw].contains(&0) || kd > d + p2 || kh > h + p2 || kw > w + p2 {
+        bail!(
+            "conv3d: kernel {kd}x{kh}x{kw} is empty or exceeds the input {d}x{h}x{w} + 2x{padding}"
+        );
     }
     let dout = d + p2 + 1 - kd;
     // Depth-major so that each depth tap is a slab of whole (Cin, H, W) slices.
@@ -272,6 +274,8 @@ mod tests {
             conv3d(&x, &tensor(&[1, 2, 5, 5, 5], 0.0), 0).is_err(),
             "kernel larger than input"
         );
+        let empty = tensor(&[1, 2, 0, 1, 1], 0.0);
+        assert!(conv3d(&x, &empty, 0).is_err(), "empty kernel");
         assert!(
             conv3d(
                 &tensor(&[2, 3, 3, 3], 0.0),
