@@ -515,12 +515,12 @@ mod tests {
         (out, closest)
     }
 
-    fn assert_close(got: &[f64], want: &[f64], tol: f64) {
-        assert_eq!(got.len(), want.len());
+    fn assert_close(what: &str, got: &[f64], want: &[f64], tol: f64) {
+        assert_eq!(got.len(), want.len(), "{what}");
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
             assert!(
                 (g - w).abs() <= tol * w.abs().max(1.0),
-                "entry {i}: got {g}, want {w}"
+                "{what}, entry {i}: got {g}, want {w}"
             );
         }
     }
@@ -546,6 +546,7 @@ mod tests {
             .unwrap();
             assert_eq!(got.dims(), volume.dims(), "{path}");
             assert_close(
+                path,
                 &to_vec(&got.to_dtype(DType::F64).unwrap()),
                 &to_vec(&volume),
                 1e-6,
@@ -574,7 +575,7 @@ mod tests {
             .unwrap()
             .contiguous()
             .unwrap();
-        assert_close(&to_vec(&flipped), &by_index, 0.0);
+        assert_close("flip", &to_vec(&flipped), &by_index, 0.0);
         let quarter = batch(&[rotation(std::f64::consts::FRAC_PI_2, 0.0, 0.0)]);
         for (path, rotate) in PATHS {
             let got = rotate(&volume, &quarter).unwrap();
@@ -599,10 +600,14 @@ mod tests {
         let f32 = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
         for (path, rotate) in PATHS {
             let got = rotate(&volume, &batch(&rs)).unwrap();
-            assert_close(&to_vec(&got), &want, 1e-13);
+            assert_close(path, &to_vec(&got), &want, 1e-13);
             let got32 = rotate(&f32(&volume), &f32(&batch(&rs))).unwrap();
-            assert_close(&to_vec(&got32.to_dtype(DType::F64).unwrap()), &want, 1e-5);
-            println!("{path} ok");
+            assert_close(
+                path,
+                &to_vec(&got32.to_dtype(DType::F64).unwrap()),
+                &want,
+                1e-5,
+            );
         }
     }
 
@@ -642,9 +647,18 @@ mod tests {
             let scalar = |t: Tensor| t.to_scalar::<f64>().unwrap();
             let want_volume = numeric_grad(|v| scalar(loss(v, &matrix)), &volume, 1e-5);
             let want_matrix = numeric_grad(|r| scalar(loss(&volume, r)), &matrix, 1e-7);
-            assert_close(&to_vec(grads.get(&volume).unwrap()), &want_volume, 1e-8);
-            assert_close(&to_vec(grads.get(&matrix).unwrap()), &want_matrix, 1e-6);
-            println!("{path} ok");
+            assert_close(
+                path,
+                &to_vec(grads.get(&volume).unwrap()),
+                &want_volume,
+                1e-8,
+            );
+            assert_close(
+                path,
+                &to_vec(grads.get(&matrix).unwrap()),
+                &want_matrix,
+                1e-6,
+            );
         }
     }
 
@@ -667,8 +681,8 @@ mod tests {
             Var::from_tensor(&matrix).unwrap(),
         );
         let (both_v, both_r) = (grad_of(&vv, &rv, &vv), grad_of(&vv, &rv, &rv));
-        assert_close(&grad_of(&vv, &matrix, &vv), &both_v, 1e-15);
-        assert_close(&grad_of(&volume, &rv, &rv), &both_r, 1e-15);
+        assert_close("volume only", &grad_of(&vv, &matrix, &vv), &both_v, 1e-15);
+        assert_close("rotation only", &grad_of(&volume, &rv, &rv), &both_r, 1e-15);
     }
 
     #[test]
