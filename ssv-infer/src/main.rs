@@ -2,9 +2,10 @@
 //! network (paper Sec. 3 and 5, SPEC sections 1, 2 and 6), checkpoint info, and a benchmark.
 //!
 //! A thin command line over the `ssv_infer` library: it parses arguments, schedules the work
-//! and reports. Exit status: 0 when every input was predicted, 1 when some input failed (each
-//! gets one `error: PATH: reason` line on stderr), 2 for usage and model errors and when the
-//! PATHs hold no image at all.
+//! and reports. Exit status: 0 when every input was predicted, 1 when some input failed (it
+//! could not be read or decoded, or its overlay not written; each gets one `error: PATH: reason`
+//! line on stderr and the run goes on), 2 for usage and model errors and when the PATHs hold no
+//! image at all.
 
 use std::io::{self, BufWriter, IsTerminal, Write};
 use std::num::NonZeroUsize;
@@ -224,17 +225,9 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
             .into_par_iter()
             .filter_map(|(i, image, viewpoint)| {
                 let path = &overlay_paths[i];
-                let write = || -> anyhow::Result<()> {
-                    if let Some(parent) = path.parent() {
-                        std::fs::create_dir_all(parent)?;
-                    }
-                    overlay::draw_axes(&image, &viewpoint)
-                        .save_with_format(path, image::ImageFormat::Png)?;
-                    Ok(())
-                };
-                write().err().map(|e| {
+                overlay::save(&image, &viewpoint, path).err().map(|e| {
                     format!(
-                        "{}: cannot write the overlay {}: {e:#}",
+                        "{}: cannot write the overlay {}: {e}",
                         inputs[i].path.display(),
                         path.display()
                     )

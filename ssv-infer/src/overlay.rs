@@ -47,6 +47,14 @@ pub fn draw_axes(image: &DynamicImage, viewpoint: &Viewpoint) -> RgbImage {
     canvas
 }
 
+/// Draws the axes on `image` and writes it to `path` as PNG, creating its folder.
+pub fn save(image: &DynamicImage, viewpoint: &Viewpoint, path: &Path) -> image::ImageResult<()> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    draw_axes(image, viewpoint).save_with_format(path, image::ImageFormat::Png)
+}
+
 /// Paints every pixel whose centre lies within `radius` of the segment `a`-`b` (a thick line
 /// with round caps). Pixel `(x, y)` covers `[x, x + 1) x [y, y + 1)`.
 pub fn draw_segment(
