@@ -1,1 +1,8 @@
-//! Self-supervised training of SSV (paper Sections 3-4, supplementary B). Work in progress: see issue 3.
+//! Self-supervised training of SSV (paper Sections 3-4, supplementary B; SPEC section 5).
+//!
+//! V and S are trained in alternation from an unlabeled image folder: a V step with S frozen
+//! ([`losses`]: `L_dis`, `L_sv`, `L_imc`, `L_sym`) and an S step with V frozen (`L_adv`,
+//! `L_sv,pair`, `L_fc`), each with Adam, plus a moving average of S for sampling.
+
+pub mod data;
+pub mod visuals;

@@ -1,0 +1,1 @@
+//! Image-folder dataset with prefetching loader.

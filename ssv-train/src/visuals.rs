@@ -1,0 +1,1 @@
+//! Pictures a person can look at: sample grids, viewpoint sweeps, loss curves.
