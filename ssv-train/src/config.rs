@@ -1,0 +1,257 @@
+//! Training hyper-parameters (SPEC section 5, supplementary B), serialisable so a run's
+//! `config.json` says exactly how it was trained and `--config FILE` can change any of them.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+/// Everything about a training run except the network sizes ([`ssv_core::ModelConfig`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Real images per V step; the S step renders about as many (see [`Trainer`](crate::Trainer)).
+    pub batch_size: usize,
+    pub adam: AdamConfig,
+    /// Multiplies the learning rate of S's mapping MLP (SPEC section 4: 0.01x the rest).
+    pub mapping_lr_scale: f64,
+    /// Decay of the moving average of S used for samples and evaluation.
+    pub ema_decay: f64,
+    pub weights: LossWeights,
+    pub losses: EnabledLosses,
+    /// Where synthetic viewpoints are drawn from, in radians.
+    pub sampling: ViewpointRange,
+    pub perceptual: PerceptualConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 8,
+            adam: AdamConfig::default(),
+            mapping_lr_scale: 0.01,
+            ema_decay: 0.999,
+            weights: LossWeights::default(),
+            losses: EnabledLosses::default(),
+            sampling: ViewpointRange::default(),
+            perceptual: PerceptualConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks the values that would otherwise fail deep inside a step.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.batch_size < 2 {
+            // Minibatch stddev and the triple batch of L_sv,pair need company.
+            return Err(format!("batch_size must be >= 2, got {}", self.batch_size));
+        }
+        let a = &self.adam;
+        if !(a.lr > 0.0 && a.lr.is_finite()) {
+            return Err(format!("adam.lr must be positive, got {}", a.lr));
+        }
+        if !(0.0..1.0).contains(&a.beta1) || !(0.0..1.0).contains(&a.beta2) {
+            return Err(format!(
+                "adam betas must lie in [0, 1), got ({}, {})",
+                a.beta1, a.beta2
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.ema_decay) {
+            return Err(format!(
+                "ema_decay must lie in [0, 1], got {}",
+                self.ema_decay
+            ));
+        }
+        for (name, [lo, hi]) in self.sampling.named() {
+            if !(lo <= hi && lo.is_finite() && hi.is_finite()) {
+                return Err(format!("sampling.{name}: bad range [{lo}, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Adam; the released code's betas (0, 0.99) and learning rate 5e-4 (SPEC section 5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self {
+            lr: 5e-4,
+            beta1: 0.0,
+            beta2: 0.99,
+            eps: 1e-8,
+        }
+    }
+}
+
+/// Loss weights; defaults are the released face training's (SPEC section 5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LossWeights {
+    /// Style-reconstruction part of `L_sv` and `L_sv,pair`.
+    pub style: f64,
+    /// Viewpoint part of `L_sv` and `L_sv,pair`.
+    pub viewpoint: f64,
+    /// `L_imc`.
+    pub image_consistency: f64,
+    /// `L_sym` (V's flip consistency).
+    pub v_flip: f64,
+    /// `L_fc` (S's flip consistency).
+    pub s_flip: f64,
+    /// WGAN-GP penalty inside `L_dis`.
+    pub gradient_penalty: f64,
+    /// Drift term `mean(c_real^2)` inside `L_dis`.
+    pub drift: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            style: 0.8,
+            viewpoint: 0.8,
+            image_consistency: 0.4,
+            v_flip: 0.4,
+            s_flip: 0.5,
+            gradient_penalty: 10.0,
+            drift: 0.001,
+        }
+    }
+}
+
+/// Switches for the paper's ablations (Table 1): without `L_imc`; without `L_imc` and
+/// `L_sym`; S without `L_sv,pair`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnabledLosses {
+    pub dis: bool,
+    pub sv: bool,
+    pub imc: bool,
+    pub sym: bool,
+    /// Adds the paper's style part `||z_hat - z_hat*||^2` to `L_sym` (the released code
+    /// keeps only the viewpoint part, so off by default).
+    pub sym_style: bool,
+    pub adv: bool,
+    pub sv_pair: bool,
+    pub fc: bool,
+}
+
+impl Default for EnabledLosses {
+    fn default() -> Self {
+        Self {
+            dis: true,
+            sv: true,
+            imc: true,
+            sym: true,
+            sym_style: false,
+            adv: true,
+            sv_pair: true,
+            fc: true,
+        }
+    }
+}
+
+/// Uniform sampling ranges of synthetic viewpoints, radians. Defaults: the released face
+/// command; full-circle categories (cars) want azimuth [-pi, pi].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ViewpointRange {
+    pub azimuth: [f64; 2],
+    pub elevation: [f64; 2],
+    pub tilt: [f64; 2],
+}
+
+impl Default for ViewpointRange {
+    fn default() -> Self {
+        Self {
+            azimuth: [-1.4, 1.4],
+            elevation: [-1.2, 1.2],
+            tilt: [-0.75, 0.75],
+        }
+    }
+}
+
+impl ViewpointRange {
+    pub fn named(&self) -> [(&'static str, [f64; 2]); 3] {
+        [
+            ("azimuth", self.azimuth),
+            ("elevation", self.elevation),
+            ("tilt", self.tilt),
+        ]
+    }
+}
+
+/// The feature extractor `Phi` of `L_imc` (see [`crate::perceptual`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum PerceptualConfig {
+    /// A fixed, seeded random convolutional network: needs no download.
+    RandomConv {
+        seed: u64,
+        /// Output channels of each 3x3 conv -> LReLU -> x0.5 stage.
+        channels: Vec<usize>,
+    },
+    /// torchvision VGG16 or AlexNet `features` weights converted to safetensors
+    /// (`features.N.weight` / `features.N.bias`); the architecture is recognised from the
+    /// first layer's shape. Features are taken after layer `last_layer` (torchvision index;
+    /// default 29 = relu5_3 for VGG16, 4 = relu2 for AlexNet).
+    Torchvision {
+        path: PathBuf,
+        #[serde(default)]
+        last_layer: Option<usize>,
+        /// Images are resized to about this size before the network (ImageNet nets see 224).
+        #[serde(default = "default_input_size")]
+        input_size: usize,
+    },
+}
+
+fn default_input_size() -> usize {
+    224
+}
+
+impl Default for PerceptualConfig {
+    fn default() -> Self {
+        Self::RandomConv {
+            seed: 0x5eed,
+            channels: vec![32, 64, 128],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn partial_json_fills_defaults_and_unknown_fields_are_refused() {
+        let cfg: TrainConfig =
+            serde_json::from_str(r#"{"batch_size": 4, "losses": {"imc": false}}"#).unwrap();
+        assert_eq!(cfg.batch_size, 4);
+        assert!(!cfg.losses.imc && cfg.losses.sym);
+        assert_eq!(cfg.weights, LossWeights::default());
+        assert!(serde_json::from_str::<TrainConfig>(r#"{"batch": 4}"#).is_err());
+        let round: TrainConfig =
+            serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(round, cfg);
+    }
+
+    #[test]
+    fn validate_rejects_bad_values() {
+        let mut cfg = TrainConfig::default();
+        assert!(cfg.validate().is_ok());
+        cfg.batch_size = 1;
+        assert!(cfg.validate().unwrap_err().contains("batch_size"));
+        let mut cfg = TrainConfig::default();
+        cfg.adam.beta2 = 1.0;
+        assert!(cfg.validate().is_err());
+        let mut cfg = TrainConfig::default();
+        cfg.sampling.tilt = [1.0, -1.0];
+        assert!(cfg.validate().unwrap_err().contains("tilt"));
+    }
+}

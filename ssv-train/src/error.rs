@@ -1,0 +1,36 @@
+//! The library's error type.
+
+use std::path::PathBuf;
+
+use ssv_core::CheckpointError;
+
+use crate::data::DataError;
+use crate::perceptual::PerceptualError;
+use crate::visuals::VisualsError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("loss {term} is {value} at step {step}; stopping (the last checkpoint written before it is kept)")]
+    NonFinite { term: String, value: f64, step: u64 },
+    #[error("config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Visuals(#[from] VisualsError),
+    #[error(transparent)]
+    Perceptual(#[from] PerceptualError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {reason}")]
+    Run { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T, E = TrainError> = std::result::Result<T, E>;

@@ -1,0 +1,534 @@
+//! The alternating optimisation of supplementary B: a V step with S frozen, then an S step
+//! with V frozen, each with its own Adam, plus the moving average of S.
+//!
+//! Variables live in three `VarMap`s whose names are the checkpoint's (`v.`, `s.`, `s_ema.`).
+//! The frozen network of each step is the same network built on detached views of the other's
+//! variables: the optimiser writes variables in place, so the views always see the current
+//! weights, and backward never spends time on the frozen network's weight gradients.
+
+use std::collections::{BTreeMap, HashMap};
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use ssv_core::checkpoint::{prefix, Checkpoint};
+use ssv_core::rotation::rotation_matrices_from_cos_sin;
+use ssv_core::{ModelConfig, SConfig, SynthesisNet, ViewpointNet};
+
+use crate::config::TrainConfig;
+use crate::error::{Result, TrainError};
+use crate::losses;
+use crate::optim::Adam;
+use crate::perceptual::{self, Perceptual};
+use crate::sampling::{self, Purpose, Synthetic};
+
+/// Metadata keys of the training state in a run checkpoint (see `weights-format.md`).
+pub mod keys {
+    pub const STATE: &str = "ssv.train.state";
+    pub const CONFIG: &str = "ssv.train.config";
+}
+
+const ADAM_V: &str = "train.adam_v";
+const ADAM_S: &str = "train.adam_s";
+
+/// Scalars a run needs besides tensors: with these, the next step is fully determined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Steps completed.
+    pub step: u64,
+    /// Seeds the per-step random streams ([`crate::sampling::rng`]) and the data order.
+    pub seed: u64,
+    pub adam_v_steps: u64,
+    pub adam_s_steps: u64,
+}
+
+/// Every loss term of one step (unweighted, by name) and the two weighted totals.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepLosses {
+    /// The step these losses were computed at (before its update).
+    pub step: u64,
+    pub loss_v: f64,
+    pub loss_s: f64,
+    pub terms: BTreeMap<String, f64>,
+}
+
+/// Accumulates a weighted total and the unweighted terms, refusing non-finite values.
+struct Totals {
+    step: u64,
+    total: Option<Tensor>,
+    terms: BTreeMap<String, f64>,
+}
+
+impl Totals {
+    fn new(step: u64) -> Self {
+        Self {
+            step,
+            total: None,
+            terms: BTreeMap::new(),
+        }
+    }
+
+    fn log(&mut self, name: &str, term: &Tensor) -> Result<()> {
+        let value = term.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite {
+                term: name.into(),
+                value,
+                step: self.step,
+            });
+        }
+        self.terms.insert(name.into(), value);
+        Ok(())
+    }
+
+    fn add(&mut self, name: &str, term: &Tensor, weight: f64) -> Result<()> {
+        self.log(name, term)?;
+        let weighted = (term * weight)?;
+        self.total = Some(match self.total.take() {
+            None => weighted,
+            Some(t) => (t + weighted)?,
+        });
+        Ok(())
+    }
+
+    /// The total's value, and its gradients (none when every term is switched off).
+    fn finish(
+        mut self,
+        total_name: &str,
+    ) -> Result<(f64, Option<GradStore>, BTreeMap<String, f64>)> {
+        let Some(total) = self.total.take() else {
+            return Ok((0.0, None, self.terms));
+        };
+        self.log(total_name, &total)?;
+        let value = self.terms.remove(total_name).unwrap_or_default();
+        let grads = total.backward()?;
+        Ok((value, Some(grads), self.terms))
+    }
+}
+
+/// V, S, the moving average of S, both optimisers and the step counter.
+pub struct Trainer {
+    model: ModelConfig,
+    s_config: SConfig,
+    config: TrainConfig,
+    device: Device,
+    state: TrainState,
+    v_vars: VarMap,
+    s_vars: VarMap,
+    ema_vars: VarMap,
+    v: ViewpointNet,
+    v_frozen: ViewpointNet,
+    s: SynthesisNet,
+    s_frozen: SynthesisNet,
+    s_ema: SynthesisNet,
+    opt_v: Adam,
+    opt_s: Adam,
+    phi: Box<dyn Perceptual>,
+}
+
+impl Trainer {
+    /// Fresh networks; weights drawn from `seed`, so two runs with one seed start alike.
+    pub fn new(
+        model: ModelConfig,
+        config: TrainConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        model.validate().map_err(TrainError::Config)?;
+        config.validate().map_err(TrainError::Config)?;
+        let Some(s_config) = model.s.clone() else {
+            return Err(TrainError::Config(format!(
+                "preset {} has no synthesis network to train",
+                model.preset
+            )));
+        };
+        let (v_vars, s_vars, ema_vars) = (VarMap::new(), VarMap::new(), VarMap::new());
+        let vb =
+            |vars: &VarMap, part: &str| VarBuilder::from_varmap(vars, DType::F32, device).pp(part);
+        let v = ViewpointNet::new(&model.v, vb(&v_vars, prefix::V))?;
+        let s = SynthesisNet::new(&s_config, vb(&s_vars, prefix::S))?;
+        let s_ema = SynthesisNet::new(&s_config, vb(&ema_vars, prefix::S_EMA))?;
+        let mut init = sampling::rng(seed, 0, Purpose::Init);
+        for vars in [&v_vars, &s_vars] {
+            reseed_normal_weights(vars, &mut init)?;
+        }
+        copy_vars(&s_vars, prefix::S, &ema_vars, prefix::S_EMA)?;
+        let v_frozen = ViewpointNet::new(&model.v, frozen_view(&v_vars, device))?;
+        let s_frozen = SynthesisNet::new(&s_config, frozen_view(&s_vars, device))?;
+        let mapping = format!("{}.mapping.", prefix::S);
+        let scale = config.mapping_lr_scale;
+        let opt_v = Adam::new(&v_vars, config.adam.clone(), |_| 1.0)?;
+        let opt_s = Adam::new(&s_vars, config.adam.clone(), |name| {
+            if name.starts_with(&mapping) {
+                scale
+            } else {
+                1.0
+            }
+        })?;
+        let phi = perceptual::build(&config.perceptual, device)?;
+        Ok(Self {
+            model,
+            s_config,
+            config,
+            device: device.clone(),
+            state: TrainState {
+                step: 0,
+                seed,
+                adam_v_steps: 0,
+                adam_s_steps: 0,
+            },
+            v_vars,
+            s_vars,
+            ema_vars,
+            v,
+            v_frozen,
+            s,
+            s_frozen,
+            s_ema,
+            opt_v,
+            opt_s,
+            phi,
+        })
+    }
+
+    /// Continues from a run checkpoint written by [`Self::checkpoint`]: weights, moving
+    /// average, optimiser moments, step and seed. `config` may differ from the saved one (e.g.
+    /// a new learning rate); the networks' sizes come from the checkpoint.
+    pub fn resume(checkpoint: &Checkpoint, config: TrainConfig, device: &Device) -> Result<Self> {
+        let state: TrainState = checkpoint
+            .extra_metadata
+            .get(keys::STATE)
+            .ok_or_else(|| TrainError::Config(format!("checkpoint has no {} metadata: not a training checkpoint (use --init to start from its weights)", keys::STATE)))
+            .and_then(|s| serde_json::from_str(s).map_err(|e| TrainError::Config(format!("{}: {e}", keys::STATE))))?;
+        let mut trainer = Self::new(checkpoint.config.clone(), config, state.seed, device)?;
+        trainer.load_weights(checkpoint, true)?;
+        trainer
+            .opt_v
+            .load_state(ADAM_V, &checkpoint.tensors, state.adam_v_steps)?;
+        trainer
+            .opt_s
+            .load_state(ADAM_S, &checkpoint.tensors, state.adam_s_steps)?;
+        trainer.state = state;
+        Ok(trainer)
+    }
+
+    /// Starts a new run from another run's (or a V-only) checkpoint's weights (the paper's
+    /// refinement on a new collection): fresh optimisers, step 0. Parts the checkpoint lacks
+    /// keep their fresh initialisation; a missing moving average starts as a copy of S.
+    pub fn init_from(&mut self, checkpoint: &Checkpoint) -> Result<()> {
+        if checkpoint.config.v != self.model.v
+            || checkpoint
+                .config
+                .s
+                .as_ref()
+                .is_some_and(|s| *s != self.s_config)
+        {
+            return Err(TrainError::Config(format!(
+                "--init checkpoint has preset {} with other network sizes than this run's {}",
+                checkpoint.config.preset, self.model.preset
+            )));
+        }
+        self.load_weights(checkpoint, false)
+    }
+
+    fn load_weights(&mut self, checkpoint: &Checkpoint, require_all: bool) -> Result<()> {
+        let has = |part: &str| {
+            checkpoint
+                .tensors
+                .keys()
+                .any(|k| k.starts_with(&format!("{part}.")))
+        };
+        for (vars, part) in [
+            (&self.v_vars, prefix::V),
+            (&self.s_vars, prefix::S),
+            (&self.ema_vars, prefix::S_EMA),
+        ] {
+            if !has(part) {
+                if require_all {
+                    return Err(TrainError::Config(format!(
+                        "training checkpoint has no `{part}.` tensors"
+                    )));
+                }
+                if part == prefix::S_EMA && has(prefix::S) {
+                    copy_vars(&self.s_vars, prefix::S, &self.ema_vars, prefix::S_EMA)?;
+                }
+                continue;
+            }
+            let data = vars.data().lock().expect("VarMap lock poisoned");
+            for (name, var) in data.iter() {
+                let Some(t) = checkpoint.tensors.get(name) else {
+                    return Err(TrainError::Config(format!(
+                        "checkpoint lacks tensor {name}"
+                    )));
+                };
+                var.set(&t.to_device(&self.device)?.to_dtype(DType::F32)?)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn state(&self) -> TrainState {
+        self.state
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.state.step
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    pub fn model_config(&self) -> &ModelConfig {
+        &self.model
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn viewpoint_net(&self) -> &ViewpointNet {
+        &self.v
+    }
+
+    /// The moving average of S (for samples and evaluation).
+    pub fn synthesis_ema(&self) -> &SynthesisNet {
+        &self.s_ema
+    }
+
+    pub fn perceptual(&self) -> &dyn Perceptual {
+        self.phi.as_ref()
+    }
+
+    /// One iteration: a V step on `real` (B, 3, R, R) and its mirror image `mirrored`, then
+    /// an S step. A non-finite loss stops before any weight changes.
+    pub fn step(&mut self, real: &Tensor, mirrored: &Tensor) -> Result<StepLosses> {
+        let step = self.state.step;
+        let (loss_v, mut terms) = self.v_step(real, mirrored)?;
+        let (loss_s, s_terms) = self.s_step(real.dim(0)?)?;
+        terms.extend(s_terms);
+        self.state.step += 1;
+        Ok(StepLosses {
+            step,
+            loss_v,
+            loss_s,
+            terms,
+        })
+    }
+
+    /// The V step (S frozen): `L_dis + w L_sv + w L_imc + w L_sym`.
+    pub fn v_step(
+        &mut self,
+        real: &Tensor,
+        mirrored: &Tensor,
+    ) -> Result<(f64, BTreeMap<String, f64>)> {
+        let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
+        let b = real.dim(0)?;
+        let mut rng = sampling::rng(self.state.seed, self.state.step, Purpose::VStep);
+        let synth = Synthetic::draw(
+            &mut rng,
+            b,
+            self.s_config.style_dim(),
+            &cfg.sampling,
+            &self.device,
+        )?;
+        let eps = sampling::uniform(&mut rng, b, &self.device)?;
+        let mut totals = Totals::new(self.state.step);
+        let out_real = self.v.forward(real)?;
+        if on.dis || on.sv {
+            let fake = self
+                .s_frozen
+                .forward(&synth.rotations, &synth.styles)?
+                .detach();
+            let out_fake = self.v.forward(&fake)?;
+            if on.dis {
+                let d =
+                    losses::l_dis(&self.v, &out_real.score, &out_fake.score, real, &fake, &eps)?;
+                totals.add("L_dis.wasserstein", &d.wasserstein, 1.0)?;
+                totals.add("L_dis.drift", &d.drift, w.drift)?;
+                totals.add(
+                    "L_dis.gradient_penalty",
+                    &d.gradient_penalty,
+                    w.gradient_penalty,
+                )?;
+            }
+            if on.sv {
+                let sv = losses::l_sv(&out_fake, &synth.styles, &synth.targets)?;
+                totals.add("L_sv.style", &sv.style, w.style)?;
+                totals.add("L_sv.viewpoint", &sv.viewpoint, w.viewpoint)?;
+            }
+        }
+        if on.imc {
+            let (cos, sin) = out_real.heads.cos_sin()?;
+            let rotations = rotation_matrices_from_cos_sin(&cos, &sin)?;
+            let reconstructed = self.s_frozen.forward(&rotations, &out_real.style)?;
+            let imc = losses::l_imc(self.phi.as_ref(), real, &reconstructed)?;
+            totals.add("L_imc", &imc, w.image_consistency)?;
+        }
+        if on.sym {
+            let out_mirrored = self.v.forward(mirrored)?;
+            let sym = losses::l_sym(&out_real, &out_mirrored, on.sym_style)?;
+            totals.add("L_sym", &sym, w.v_flip)?;
+        }
+        let (loss, grads, mut terms) = totals.finish("loss_v")?;
+        if let Some(grads) = grads {
+            self.opt_v.step(&grads)?;
+            self.state.adam_v_steps = self.opt_v.steps();
+        }
+        if let (Some(wass), Some(drift)) =
+            (terms.get("L_dis.wasserstein"), terms.get("L_dis.drift"))
+        {
+            let gp = terms
+                .get("L_dis.gradient_penalty")
+                .copied()
+                .unwrap_or_default();
+            let l_dis = wass + w.drift * drift + w.gradient_penalty * gp;
+            terms.insert("L_dis".into(), l_dis);
+        }
+        Ok((loss, terms))
+    }
+
+    /// The S step (V frozen): `L_adv + w L_sv,pair + w L_fc`, then the moving average.
+    /// `batch_size` real images' worth: the triple batch has `ceil(B / 3)` per group.
+    pub fn s_step(&mut self, batch_size: usize) -> Result<(f64, BTreeMap<String, f64>)> {
+        let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
+        let group = batch_size.div_ceil(3).max(1);
+        let mut rng = sampling::rng(self.state.seed, self.state.step, Purpose::SStep);
+        let style_dim = self.s_config.style_dim();
+        let synth = match on.sv_pair {
+            true => sampling::pair_batch(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
+            false => Synthetic::draw(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
+        };
+        let mut totals = Totals::new(self.state.step);
+        let images = self.s.forward(&synth.rotations, &synth.styles)?;
+        if on.adv || on.sv_pair {
+            let out = self.v_frozen.forward(&images)?;
+            if on.adv {
+                totals.add("L_adv", &losses::l_adv(&out.score)?, 1.0)?;
+            }
+            if on.sv_pair {
+                let pair = losses::l_sv_pair(&out, &synth.styles, &synth.targets)?;
+                totals.add("L_sv,pair.style", &pair.style, w.style)?;
+                totals.add("L_sv,pair.viewpoint", &pair.viewpoint, w.viewpoint)?;
+            }
+        }
+        if on.fc {
+            let plain = Synthetic::new(
+                synth.viewpoints[..group].to_vec(),
+                synth.styles.narrow(0, 0, group)?,
+            )?;
+            let mirrored = plain.mirrored_views()?;
+            let flipped_view = self.s.forward(&mirrored.rotations, &mirrored.styles)?;
+            let fc = losses::l_fc(&flipped_view, &images.narrow(0, 0, group)?)?;
+            totals.add("L_fc", &fc, w.s_flip)?;
+        }
+        let (loss, grads, terms) = totals.finish("loss_s")?;
+        if let Some(grads) = grads {
+            self.opt_s.step(&grads)?;
+            self.state.adam_s_steps = self.opt_s.steps();
+            self.update_ema()?;
+        }
+        Ok((loss, terms))
+    }
+
+    fn update_ema(&self) -> Result<()> {
+        let decay = self.config.ema_decay;
+        let s = self.s_vars.data().lock().expect("VarMap lock poisoned");
+        let ema = self.ema_vars.data().lock().expect("VarMap lock poisoned");
+        for (name, var) in s.iter() {
+            let ema_name = format!("{}{}", prefix::S_EMA, &name[prefix::S.len()..]);
+            let avg = &ema[&ema_name];
+            let next = ((avg.as_tensor().detach() * decay)?
+                + (var.as_tensor().detach() * (1.0 - decay))?)?;
+            avg.set(&next)?;
+        }
+        Ok(())
+    }
+
+    /// Everything needed to continue the run exactly (see `weights-format.md`, run checkpoints).
+    pub fn checkpoint(&self) -> Result<Checkpoint> {
+        let mut tensors = HashMap::new();
+        for vars in [&self.v_vars, &self.s_vars, &self.ema_vars] {
+            for (name, var) in vars.data().lock().expect("VarMap lock poisoned").iter() {
+                tensors.insert(name.clone(), var.as_tensor().detach());
+            }
+        }
+        tensors.extend(self.opt_v.state(ADAM_V));
+        tensors.extend(self.opt_s.state(ADAM_S));
+        let mut ckpt = Checkpoint::new(self.model.clone(), tensors);
+        let json = |e: serde_json::Error| TrainError::Config(e.to_string());
+        ckpt.extra_metadata.insert(
+            keys::STATE.into(),
+            serde_json::to_string(&self.state).map_err(json)?,
+        );
+        ckpt.extra_metadata.insert(
+            keys::CONFIG.into(),
+            serde_json::to_string(&self.config).map_err(json)?,
+        );
+        Ok(ckpt)
+    }
+
+    /// V alone, ready for `ssv-infer`.
+    pub fn viewpoint_checkpoint(&self) -> Checkpoint {
+        let tensors = self
+            .v_vars
+            .data()
+            .lock()
+            .expect("VarMap lock poisoned")
+            .iter()
+            .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
+            .collect();
+        Checkpoint::new(self.model.clone(), tensors)
+    }
+}
+
+/// A `VarBuilder` over detached views of `vars` (names unchanged): a network built on it reads
+/// the current weights but records no gradient for them.
+fn frozen_view(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
+    let tensors: HashMap<String, Tensor> = vars
+        .data()
+        .lock()
+        .expect("VarMap lock poisoned")
+        .iter()
+        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
+        .collect();
+    VarBuilder::from_tensors(tensors, DType::F32, device)
+}
+
+/// Redraws every N(0, 1)-initialised variable (equalized-lr weights end in `weight`; S's
+/// learned constant) from `rng`, in name order, so that initialisation follows the run's seed
+/// (candle's own CPU generator cannot be seeded).
+fn reseed_normal_weights(vars: &VarMap, rng: &mut impl rand::Rng) -> Result<()> {
+    let data = vars.data().lock().expect("VarMap lock poisoned");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        if !(name.ends_with("weight") || name.ends_with("constant")) {
+            continue;
+        }
+        let var = &data[name];
+        let values: Vec<f32> = (0..var.elem_count())
+            .map(|_| StandardNormal.sample(rng))
+            .collect();
+        var.set(&Tensor::from_vec(values, var.shape(), var.device())?)?;
+    }
+    Ok(())
+}
+
+/// `to.{name} = from.{name}` for every variable of `from` (prefix `from_part` replaced).
+fn copy_vars(from: &VarMap, from_part: &str, to: &VarMap, to_part: &str) -> Result<()> {
+    let src = from.data().lock().expect("VarMap lock poisoned");
+    let dst = to.data().lock().expect("VarMap lock poisoned");
+    for (name, var) in src.iter() {
+        let target = format!("{to_part}{}", &name[from_part.len()..]);
+        let Some(d) = dst.get(&target) else {
+            return Err(TrainError::Config(format!(
+                "no variable {target} to copy {name} into"
+            )));
+        };
+        d.set(&var.as_tensor().detach().copy()?)?;
+    }
+    Ok(())
+}
