@@ -111,20 +111,20 @@ impl Totals {
 /// V, S, the moving average of S, both optimisers and the step counter.
 pub struct Trainer {
     model: ModelConfig,
-    s_config: SConfig,
+    pub(crate) s_config: SConfig,
     config: TrainConfig,
     device: Device,
-    state: TrainState,
-    v_vars: VarMap,
-    s_vars: VarMap,
+    pub(crate) state: TrainState,
+    pub(crate) v_vars: VarMap,
+    pub(crate) s_vars: VarMap,
     ema_vars: VarMap,
-    v: ViewpointNet,
+    pub(crate) v: ViewpointNet,
     v_frozen: ViewpointNet,
-    s: SynthesisNet,
+    pub(crate) s: SynthesisNet,
     s_frozen: SynthesisNet,
     s_ema: SynthesisNet,
-    opt_v: Adam,
-    opt_s: Adam,
+    pub(crate) opt_v: Adam,
+    pub(crate) opt_s: Adam,
     phi: Box<dyn Perceptual>,
 }
 
