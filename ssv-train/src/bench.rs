@@ -72,7 +72,12 @@ fn time(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<PartTiming>
 }
 
 /// Times each part `repeats` times (after one warm-up) with random weights and images.
-pub fn bench(model: ModelConfig, batch_size: usize, repeats: usize, device: &Device) -> Result<BenchReport> {
+pub fn bench(
+    model: ModelConfig,
+    batch_size: usize,
+    repeats: usize,
+    device: &Device,
+) -> Result<BenchReport> {
     let config = TrainConfig {
         batch_size,
         ..TrainConfig::default()

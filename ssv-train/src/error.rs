@@ -15,7 +15,7 @@ pub enum TrainError {
     #[error("config: {0}")]
     Config(String),
     #[error(transparent)]
-    Checkpoint(#[from] CheckpointError),
+    Checkpoint(#[from] Box<CheckpointError>),
     #[error(transparent)]
     Data(#[from] DataError),
     #[error(transparent)]
@@ -34,3 +34,10 @@ pub enum TrainError {
 }
 
 pub type Result<T, E = TrainError> = std::result::Result<T, E>;
+
+impl From<CheckpointError> for TrainError {
+    fn from(e: CheckpointError) -> Self {
+        // Boxed: the report inside a checkpoint error would make every `Result` large.
+        Self::Checkpoint(Box::new(e))
+    }
+}

@@ -4,13 +4,16 @@
 //! ([`losses`]: `L_dis`, `L_sv`, `L_imc`, `L_sym`) and an S step with V frozen (`L_adv`,
 //! `L_sv,pair`, `L_fc`), each with Adam, plus a moving average of S for sampling.
 
+pub mod bench;
 pub mod config;
 pub mod data;
 pub mod error;
 pub mod losses;
 pub mod optim;
 pub mod perceptual;
+pub mod run;
 pub mod sampling;
+pub mod session;
 pub mod trainer;
 pub mod visuals;
 

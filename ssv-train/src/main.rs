@@ -1,1 +1,291 @@
-fn main() {}
+//! `ssv-train`: train V and S on an unlabeled image folder, list presets, and benchmark.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use clap::{Parser, Subcommand, ValueEnum};
+use ssv_core::config::PRESETS;
+use ssv_core::ModelConfig;
+use ssv_train::session::{self, Overrides, TrainOptions};
+use ssv_train::TrainConfig;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "ssv-train",
+    version,
+    about = "Self-supervised viewpoint learning (SSV, CVPR 2020)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeviceKind {
+    Cpu,
+    Cuda,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train V and S from a folder of unlabeled images
+    Train {
+        /// Image folder (searched recursively: jpg, png, webp, bmp)
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
+        preset: String,
+        /// Run folder: checkpoints, metrics, pictures
+        #[arg(long)]
+        out: PathBuf,
+        /// Total steps of the run (a resumed run does the rest)
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Stop after this many minutes of this invocation (checkpointed)
+        #[arg(long)]
+        minutes: Option<f64>,
+        #[arg(long)]
+        batch_size: Option<usize>,
+        #[arg(long)]
+        lr: Option<f64>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Steps between checkpoints (one is always written at the end)
+        #[arg(long, default_value_t = 500)]
+        checkpoint_every: u64,
+        /// Run checkpoints to keep
+        #[arg(long, default_value_t = 3)]
+        keep: usize,
+        /// Steps between sample grids and viewpoint sweeps
+        #[arg(long, default_value_t = 500)]
+        visuals_every: u64,
+        /// Continue the newest valid checkpoint in --out (a folder without one starts afresh)
+        #[arg(long)]
+        resume: bool,
+        /// Start from this checkpoint's weights (fresh optimisers, step 0)
+        #[arg(long, conflicts_with = "resume")]
+        init: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceKind,
+        /// Training config JSON (any subset of the fields of `config.json`'s "train")
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// List the presets with their resolution, style size and GMACs per image
+    Presets {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Time a full SSV iteration and its parts on random data
+    Bench {
+        #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
+        preset: String,
+        #[arg(long, default_value_t = 8)]
+        batch_size: usize,
+        /// Timed repeats of each part (after one warm-up)
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceKind,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn device(kind: DeviceKind) -> Result<Device> {
+    match kind {
+        DeviceKind::Cpu => Ok(Device::Cpu),
+        DeviceKind::Cuda => Device::new_cuda(0).context(
+            "--device cuda: no CUDA device (ssv-train must be built with --features cuda)",
+        ),
+    }
+}
+
+fn preset(name: &str) -> Result<ModelConfig> {
+    ModelConfig::preset(name).with_context(|| format!("unknown preset {name}"))
+}
+
+fn main() -> ExitCode {
+    // Read by candle once per thread at its first backward, so it must be set before any
+    // thread starts: without it the gradient penalty's double backward is silently wrong.
+    std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Presets { json } => presets(json),
+        Command::Bench {
+            preset: name,
+            batch_size,
+            repeats,
+            device: kind,
+            json,
+        } => {
+            let report =
+                ssv_train::bench::bench(preset(&name)?, batch_size, repeats, &device(kind)?)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "preset {} batch {} (V {:.3} GMACs, S {:.3} GMACs per image), median of {}",
+                    report.preset,
+                    report.batch_size,
+                    report.v_gmacs,
+                    report.s_gmacs,
+                    report.repeats
+                );
+                println!(
+                    "{:<22} {:>10} {:>10} {:>10}",
+                    "part", "median s", "min s", "peak MiB"
+                );
+                for (name, t) in [
+                    ("iteration (V + S)", &report.iteration),
+                    ("V forward+backward", &report.v_forward_backward),
+                    ("gradient penalty", &report.gradient_penalty),
+                    ("S forward+backward", &report.s_forward_backward),
+                ] {
+                    println!(
+                        "{name:<22} {:>10.3} {:>10.3} {:>10.0}",
+                        t.median_s, t.min_s, t.peak_mib
+                    );
+                }
+                println!("{:.1} real images/s", report.images_per_s);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Train {
+            data,
+            preset: name,
+            out,
+            steps,
+            minutes,
+            batch_size,
+            lr,
+            seed,
+            checkpoint_every,
+            keep,
+            visuals_every,
+            resume,
+            init,
+            device: kind,
+            config,
+        } => {
+            let mut train_config = match &config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .with_context(|| format!("{}", path.display()))?;
+                    serde_json::from_str::<TrainConfig>(&text)
+                        .with_context(|| format!("{}: not a training config", path.display()))?
+                }
+                None => TrainConfig::default(),
+            };
+            if let Some(b) = batch_size {
+                train_config.batch_size = b;
+            }
+            if let Some(lr) = lr {
+                train_config.adam.lr = lr;
+            }
+            if steps.is_none() && minutes.is_none() {
+                bail!("give --steps N or --minutes M");
+            }
+            let stop = Arc::new(AtomicBool::new(false));
+            let handler_stop = stop.clone();
+            ctrlc::set_handler(move || {
+                if handler_stop.swap(true, Ordering::SeqCst) {
+                    eprintln!("\ninterrupted again: exiting without a checkpoint");
+                    std::process::exit(130);
+                }
+                eprintln!("\ninterrupted: finishing this step and writing a checkpoint (Ctrl-C again to quit now)");
+            })
+            .context("installing the Ctrl-C handler")?;
+            let options = TrainOptions {
+                data,
+                out,
+                model: preset(&name)?,
+                config: train_config,
+                steps,
+                minutes,
+                checkpoint_every,
+                keep,
+                visuals_every,
+                resume,
+                init,
+                seed,
+                overrides: Overrides { lr, batch_size },
+                progress: std::io::stderr().is_terminal(),
+            };
+            let summary = session::train(&options, &device(kind)?, &stop)?;
+            let ckpt = summary
+                .checkpoint
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default();
+            eprintln!(
+                "{} at step {} (started at {}); checkpoint {ckpt}; {} unreadable image(s) skipped",
+                if summary.interrupted {
+                    "interrupted"
+                } else {
+                    "done"
+                },
+                summary.last_step,
+                summary.first_step,
+                summary.skipped_images
+            );
+            Ok(if summary.interrupted {
+                ExitCode::from(130)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+    }
+}
+
+fn presets(json: bool) -> Result<ExitCode> {
+    let mut table = BTreeMap::new();
+    for name in PRESETS {
+        let cfg = preset(name)?;
+        table.insert(
+            name,
+            serde_json::json!({
+                "resolution": cfg.v.resolution,
+                "style_dim": cfg.v.style_dim,
+                "v_gmacs": cfg.v.macs_per_image() as f64 * 1e-9,
+                "s_gmacs": cfg.s.as_ref().map_or(0.0, |s| s.macs_per_image() as f64 * 1e-9),
+            }),
+        );
+    }
+    if json {
+        println!("{}", serde_json::to_string(&table)?);
+    } else {
+        println!(
+            "{:<10} {:>10} {:>10} {:>10} {:>10}",
+            "preset", "resolution", "style", "V GMACs", "S GMACs"
+        );
+        for (name, v) in &table {
+            println!(
+                "{name:<10} {:>10} {:>10} {:>10.3} {:>10.3}",
+                v["resolution"],
+                v["style_dim"],
+                v["v_gmacs"].as_f64().unwrap_or(0.0),
+                v["s_gmacs"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

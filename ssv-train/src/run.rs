@@ -139,7 +139,7 @@ impl Run {
     }
 
     /// The curves of `metrics.jsonl`: `loss_v`, `loss_s` and every term, by step.
-    pub fn loss_series(&self) -> Result<Vec<(String, Vec<(f64, f64)>)>> {
+    pub fn loss_series(&self) -> Result<Vec<crate::visuals::Series>> {
         let path = self.path("metrics.jsonl");
         let mut series: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
         for (step, line) in read_metrics(&path)? {
@@ -216,7 +216,12 @@ mod tests {
         for s in [100, 20, 3] {
             fs::write(run.path(&checkpoint_name(s)), b"x").unwrap();
         }
-        let steps: Vec<u64> = run.checkpoints().unwrap().into_iter().map(|(s, _)| s).collect();
+        let steps: Vec<u64> = run
+            .checkpoints()
+            .unwrap()
+            .into_iter()
+            .map(|(s, _)| s)
+            .collect();
         assert_eq!(steps, [3, 20, 100]);
         // All three are corrupt: none is valid.
         assert!(run.latest_valid(&Device::Cpu).unwrap().is_none());

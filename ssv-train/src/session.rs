@@ -84,7 +84,10 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
                 "already holds {} checkpoint(s) (newest {}); pass --resume to continue it or \
                  choose another --out",
                 existing.len(),
-                existing.last().map(|(_, p)| p.display().to_string()).unwrap_or_default()
+                existing
+                    .last()
+                    .map(|(_, p)| p.display().to_string())
+                    .unwrap_or_default()
             ),
         });
     }
@@ -136,13 +139,24 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
         options.data.display(),
         folder.skipped(),
         trainer.model_config().v.macs_per_image() as f64 * 1e-9,
-        trainer.model_config().s.as_ref().map_or(0, |s| s.macs_per_image()) as f64 * 1e-9,
+        trainer
+            .model_config()
+            .s
+            .as_ref()
+            .map_or(0, |s| s.macs_per_image()) as f64
+            * 1e-9,
         trainer.perceptual().describe(),
     );
     let first_step = trainer.step_count();
     let total = options.steps.unwrap_or(u64::MAX);
     let batch_size = trainer.config().batch_size;
-    let mut loader = Loader::new(folder.clone(), batch_size, trainer.state().seed, first_step, 4);
+    let mut loader = Loader::new(
+        folder.clone(),
+        batch_size,
+        trainer.state().seed,
+        first_step,
+        4,
+    );
     let mut metrics = run.metrics(first_step)?;
     let bar = progress_bar(options, first_step, total);
     let started = Instant::now();
@@ -263,11 +277,15 @@ pub fn write_visuals(run: &Run, trainer: &Trainer) -> Result<()> {
                 "elevation" => Viewpoint::new(0.0, x, 0.0),
                 _ => Viewpoint::new(0.0, 0.0, x),
             };
-            let rotations = sampling::rotations(&vec![v; SWEEP_STYLES], device)?;
+            let rotations = sampling::rotations(&[v; SWEEP_STYLES], device)?;
             let frame: Tensor = s.forward(&rotations, &styles)?;
             frames.push(visuals::image_grid(&frame, SWEEP_STYLES)?);
         }
-        visuals::save_gif(&run.path(&format!("sweeps/{step}-{name}.gif")), &frames, 120)?;
+        visuals::save_gif(
+            &run.path(&format!("sweeps/{step}-{name}.gif")),
+            &frames,
+            120,
+        )?;
     }
     Ok(())
 }

@@ -155,8 +155,8 @@ impl Trainer {
             reseed_normal_weights(vars, &mut init)?;
         }
         copy_vars(&s_vars, prefix::S, &ema_vars, prefix::S_EMA)?;
-        let v_frozen = ViewpointNet::new(&model.v, frozen_view(&v_vars, device))?;
-        let s_frozen = SynthesisNet::new(&s_config, frozen_view(&s_vars, device))?;
+        let v_frozen = ViewpointNet::new(&model.v, frozen_view(&v_vars, device).pp(prefix::V))?;
+        let s_frozen = SynthesisNet::new(&s_config, frozen_view(&s_vars, device).pp(prefix::S))?;
         let mapping = format!("{}.mapping.", prefix::S);
         let scale = config.mapping_lr_scale;
         let opt_v = Adam::new(&v_vars, config.adam.clone(), |_| 1.0)?;

@@ -148,12 +148,15 @@ pub fn save_gif(path: &Path, frames: &[RgbImage], delay_ms: u32) -> Result<(), V
     write_atomically(path, &bytes)
 }
 
+/// A named curve of `(step, value)` points.
+pub type Series = (String, Vec<(f64, f64)>);
+
 /// Plots the named `series` of `(step, value)` points as lines on one chart, [`PLOT_SIZE`]
 /// pixels, with a legend, and writes it to `path` as PNG.
 ///
 /// Non-finite points (a diverged loss) are left out rather than failing the plot, a series with
 /// one point is drawn as a dot, and with no finite point at all the chart says "no data".
-pub fn plot_losses(path: &Path, series: &[(String, Vec<(f64, f64)>)]) -> Result<(), VisualsError> {
+pub fn plot_losses(path: &Path, series: &[Series]) -> Result<(), VisualsError> {
     let plot_error = |detail: String| VisualsError::Plot {
         path: path.into(),
         detail,

@@ -1,0 +1,228 @@
+//! The alternating trainer at the tiny preset: finite losses, exact resume through a
+//! serialised checkpoint, ablation switches, non-finite detection, and V-only export.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use ssv_core::{Checkpoint, ModelConfig};
+use ssv_train::losses::flip_horizontal;
+use ssv_train::{StepLosses, TrainConfig, TrainError, Trainer};
+
+const CPU: Device = Device::Cpu;
+
+/// A deterministic "real" batch for step `k`: smooth blobs, not noise, in [-1, 1].
+fn batch(k: u64, b: usize, r: usize) -> (Tensor, Tensor) {
+    let mut rng = ChaCha8Rng::seed_from_u64(1000 + k);
+    let mut values = Vec::with_capacity(b * 3 * r * r);
+    for _ in 0..b {
+        let (cx, cy, rad) = (
+            rng.random_range(0.3..0.7),
+            rng.random_range(0.3..0.7),
+            rng.random_range(0.15..0.3),
+        );
+        let colour: [f32; 3] = [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ];
+        for c in colour {
+            for y in 0..r {
+                for x in 0..r {
+                    let (fx, fy) = (x as f64 / r as f64 - cx, y as f64 / r as f64 - cy);
+                    values.push(if fx * fx + fy * fy < rad * rad {
+                        c
+                    } else {
+                        -0.8
+                    });
+                }
+            }
+        }
+    }
+    let real = Tensor::from_vec(values, (b, 3, r, r), &CPU).unwrap();
+    let mirrored = flip_horizontal(&real).unwrap();
+    (real, mirrored)
+}
+
+fn config() -> TrainConfig {
+    TrainConfig {
+        batch_size: 4,
+        ..TrainConfig::default()
+    }
+}
+
+fn run(trainer: &mut Trainer, steps: std::ops::Range<u64>) -> Vec<StepLosses> {
+    let r = trainer.model_config().v.resolution;
+    steps
+        .map(|k| {
+            assert_eq!(trainer.step_count(), k);
+            let (real, mirrored) = batch(k, trainer.config().batch_size, r);
+            trainer.step(&real, &mirrored).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn losses_stay_finite_and_every_term_is_logged() {
+    let mut t = Trainer::new(ModelConfig::tiny(), config(), 1, &CPU).unwrap();
+    let losses = run(&mut t, 0..8);
+    let expected = [
+        "L_adv",
+        "L_dis",
+        "L_dis.drift",
+        "L_dis.gradient_penalty",
+        "L_dis.wasserstein",
+        "L_fc",
+        "L_imc",
+        "L_sv,pair.style",
+        "L_sv,pair.viewpoint",
+        "L_sv.style",
+        "L_sv.viewpoint",
+        "L_sym",
+    ];
+    for l in &losses {
+        let names: Vec<&str> = l.terms.keys().map(String::as_str).collect();
+        assert_eq!(names, expected);
+        assert!(l.loss_v.is_finite() && l.loss_s.is_finite());
+        assert!(l.terms.values().all(|v| v.is_finite()));
+    }
+    // The weighted total is what the paper's weights say it is.
+    let w = &config().weights;
+    let l = &losses[3];
+    let t = |n: &str| l.terms[n];
+    let v = t("L_dis")
+        + w.style * t("L_sv.style")
+        + w.viewpoint * t("L_sv.viewpoint")
+        + w.image_consistency * t("L_imc")
+        + w.v_flip * t("L_sym");
+    assert!(
+        (v - l.loss_v).abs() < 1e-4 * (1.0 + v.abs()),
+        "{v} vs {}",
+        l.loss_v
+    );
+    let s = t("L_adv")
+        + w.style * t("L_sv,pair.style")
+        + w.viewpoint * t("L_sv,pair.viewpoint")
+        + w.s_flip * t("L_fc");
+    assert!(
+        (s - l.loss_s).abs() < 1e-4 * (1.0 + s.abs()),
+        "{s} vs {}",
+        l.loss_s
+    );
+    assert_ne!(losses[0], losses[1], "the weights move");
+}
+
+#[test]
+fn the_same_seed_starts_the_same_run() {
+    let a = run(
+        &mut Trainer::new(ModelConfig::tiny(), config(), 5, &CPU).unwrap(),
+        0..2,
+    );
+    let b = run(
+        &mut Trainer::new(ModelConfig::tiny(), config(), 5, &CPU).unwrap(),
+        0..2,
+    );
+    let c = run(
+        &mut Trainer::new(ModelConfig::tiny(), config(), 6, &CPU).unwrap(),
+        0..2,
+    );
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+}
+
+#[test]
+fn resuming_from_a_checkpoint_repeats_the_uninterrupted_run_exactly() {
+    let mut straight = Trainer::new(ModelConfig::tiny(), config(), 3, &CPU).unwrap();
+    let expected = run(&mut straight, 0..6);
+
+    let mut first = Trainer::new(ModelConfig::tiny(), config(), 3, &CPU).unwrap();
+    let head = run(&mut first, 0..3);
+    assert_eq!(head, expected[..3]);
+    // Through bytes, as a file would go: f32 tensors and JSON metadata only.
+    let bytes = first.checkpoint().unwrap().to_bytes().unwrap();
+    drop(first);
+    let ckpt = Checkpoint::from_bytes(&bytes, Path::new("mem.safetensors"), &CPU).unwrap();
+    let mut resumed = Trainer::resume(&ckpt, config(), &CPU).unwrap();
+    assert_eq!(resumed.step_count(), 3);
+    let tail = run(&mut resumed, 3..6);
+    assert_eq!(tail, expected[3..]);
+}
+
+#[test]
+fn ablation_switches_remove_their_terms() {
+    let mut cfg = config();
+    cfg.losses.imc = false;
+    cfg.losses.sym = false;
+    cfg.losses.sv_pair = false;
+    let mut t = Trainer::new(ModelConfig::tiny(), cfg, 1, &CPU).unwrap();
+    let l = &run(&mut t, 0..2)[1];
+    for gone in ["L_imc", "L_sym", "L_sv,pair.style", "L_sv,pair.viewpoint"] {
+        assert!(!l.terms.contains_key(gone), "{gone} still logged");
+    }
+    for kept in ["L_dis", "L_sv.viewpoint", "L_adv", "L_fc"] {
+        assert!(l.terms.contains_key(kept), "{kept} missing");
+    }
+}
+
+fn v_tensors(t: &Trainer) -> HashMap<String, Vec<f32>> {
+    t.viewpoint_checkpoint()
+        .tensors
+        .into_iter()
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect()
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_step_before_any_update() {
+    let mut t = Trainer::new(ModelConfig::tiny(), config(), 1, &CPU).unwrap();
+    run(&mut t, 0..1);
+    let before = v_tensors(&t);
+    let (real, mirrored) = batch(1, 4, 32);
+    let poisoned = real.affine(1.0, f64::NAN).unwrap();
+    let err = t.step(&poisoned, &mirrored).unwrap_err();
+    match &err {
+        TrainError::NonFinite { term, step, .. } => {
+            assert_eq!(*step, 1);
+            assert!(term.starts_with("L_"), "{term}");
+        }
+        other => panic!("expected NonFinite, got {other}"),
+    }
+    assert!(err.to_string().contains("at step 1"), "{err}");
+    assert_eq!(t.step_count(), 1);
+    assert_eq!(v_tensors(&t), before, "V was not updated");
+}
+
+#[test]
+fn viewpoint_export_loads_as_a_predictor() {
+    let mut t = Trainer::new(ModelConfig::tiny(), config(), 2, &CPU).unwrap();
+    run(&mut t, 0..2);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v.safetensors");
+    t.viewpoint_checkpoint().save(&path).unwrap();
+    let predictor = ssv_infer::Predictor::load(&path).unwrap();
+    let image = image::DynamicImage::new_rgb8(32, 32);
+    let p = predictor.predict(&image).unwrap();
+    assert!(p.raw.azimuth.is_finite());
+    // The export holds exactly V's tensors.
+    let ckpt = Checkpoint::load(&path, &CPU).unwrap();
+    assert!(ckpt.tensors.keys().all(|k| k.starts_with("v.")));
+}
+
+#[test]
+fn init_copies_weights_into_a_fresh_run() {
+    let mut a = Trainer::new(ModelConfig::tiny(), config(), 2, &CPU).unwrap();
+    run(&mut a, 0..2);
+    let mut b = Trainer::new(ModelConfig::tiny(), config(), 9, &CPU).unwrap();
+    assert_ne!(v_tensors(&a), v_tensors(&b));
+    b.init_from(&a.checkpoint().unwrap()).unwrap();
+    assert_eq!(v_tensors(&a), v_tensors(&b));
+    assert_eq!(b.step_count(), 0);
+    let small = Trainer::new(ModelConfig::small(), config(), 0, &CPU).unwrap();
+    let err = b
+        .init_from(&small.checkpoint().unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("other network sizes"), "{err}");
+}
