@@ -5,7 +5,6 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::sync::OnceLock;
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -16,42 +15,10 @@ use ssv_core::checkpoint::prefix;
 use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
 use ssv_core::{Calibration, Checkpoint, ModelConfig, ViewpointNet};
 
-/// The binary as `cargo test --workspace` builds it (for `ssv-infer`'s own integration
-/// tests). Cargo builds another package's binaries only for that package's tests, so a
-/// `cargo test -p ssv-e2e` alone could find a stale one or none: the same build is asked for
-/// again, a no-op when fresh. (A plain `cargo build -p ssv-infer` would resolve features
-/// without dev-dependencies and compile the crates a second time.)
+mod common;
+
 fn binary() -> &'static Path {
-    static BINARY: OnceLock<PathBuf> = OnceLock::new();
-    BINARY.get_or_init(|| {
-        // target/<profile>/deps/infer_cli-<hash>
-        let exe = std::env::current_exe().expect("the test's own path");
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>");
-        let target_dir = profile_dir.parent().expect("target");
-        let profile = match profile_dir.file_name().unwrap().to_string_lossy().as_ref() {
-            "debug" => "dev".to_string(),
-            other => other.to_string(),
-        };
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let status = Command::new(cargo)
-            .args([
-                "test",
-                "--quiet",
-                "--workspace",
-                "--no-run",
-                "--profile",
-                &profile,
-            ])
-            .arg("--target-dir")
-            .arg(target_dir)
-            .status()
-            .expect("cargo runs");
-        assert!(status.success(), "building ssv-infer failed");
-        profile_dir.join(format!("ssv-infer{}", std::env::consts::EXE_SUFFIX))
-    })
+    common::binary("ssv-infer")
 }
 
 fn run(args: &[&str]) -> Output {

@@ -1,0 +1,260 @@
+//! End-to-end tests of the `ssv-train` binary at the tiny preset on a generated folder:
+//! the run folder's contents, finite metrics, exact resume, refusal to overwrite a run,
+//! passing over a corrupt checkpoint, `presets`, `bench`, and the exported V in `ssv-infer`.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use image::{Rgb, RgbImage};
+use serde_json::Value;
+
+mod common;
+
+fn ssv_train(args: &[&str]) -> Output {
+    Command::new(common::binary("ssv-train"))
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("ssv-train runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// 16 images of coloured discs on a dark ground, plus one broken file.
+fn image_folder(dir: &Path) {
+    std::fs::create_dir_all(dir.join("nested")).unwrap();
+    for i in 0..16u32 {
+        let (cx, cy, r) = (
+            12.0 + (i % 4) as f32 * 4.0,
+            14.0 + (i / 4) as f32 * 3.0,
+            8.0 + (i % 3) as f32 * 2.0,
+        );
+        let colour = Rgb([(60 + 12 * i) as u8, (200 - 9 * i) as u8, (40 + 5 * i) as u8]);
+        let img = RgbImage::from_fn(40, 40, |x, y| {
+            let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+            if dx * dx + dy * dy < r * r {
+                colour
+            } else {
+                Rgb([20, 20, 30])
+            }
+        });
+        let sub = if i % 5 == 0 { "nested/" } else { "" };
+        img.save(dir.join(format!("{sub}{i}.png"))).unwrap();
+    }
+    std::fs::write(dir.join("broken.png"), b"not a png").unwrap();
+}
+
+fn train(data: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--out",
+        out.to_str().unwrap(),
+        "--batch-size",
+        "4",
+        "--checkpoint-every",
+        "3",
+        "--visuals-every",
+        "3",
+        "--seed",
+        "11",
+    ];
+    args.extend_from_slice(extra);
+    ssv_train(&args)
+}
+
+/// Each metrics line without its timings.
+fn losses(run: &Path) -> Vec<Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: Value = serde_json::from_str(l).unwrap();
+            let map = v.as_object_mut().unwrap();
+            map.remove("images_per_s");
+            map.remove("seconds");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn train_resume_and_infer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("images");
+    image_folder(&data);
+
+    // An uninterrupted run of 6 steps.
+    let a = tmp.path().join("a");
+    let out = train(&data, &a, &["--steps", "6"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("broken.png"),
+        "the unreadable file is named: {}",
+        stderr(&out)
+    );
+    for f in [
+        "config.json",
+        "ckpt-3.safetensors",
+        "ckpt-6.safetensors",
+        "v-latest.safetensors",
+        "metrics.jsonl",
+        "loss.png",
+        "samples/0.png",
+        "samples/3.png",
+        "samples/6.png",
+        "sweeps/6-azimuth.gif",
+        "sweeps/6-elevation.gif",
+        "sweeps/6-tilt.gif",
+    ] {
+        assert!(a.join(f).is_file(), "{f} missing");
+    }
+    let metrics = losses(&a);
+    assert_eq!(metrics.len(), 6);
+    for (k, m) in metrics.iter().enumerate() {
+        assert_eq!(m["step"], k as u64);
+        for key in [
+            "loss_v",
+            "loss_s",
+            "L_dis",
+            "L_imc",
+            "L_sym",
+            "L_adv",
+            "L_fc",
+            "L_sv,pair.viewpoint",
+        ] {
+            let v = m[key]
+                .as_f64()
+                .unwrap_or_else(|| panic!("step {k}: {key} missing"));
+            assert!(v.is_finite(), "step {k}: {key} = {v}");
+        }
+    }
+    let config: Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["model"]["preset"], "tiny");
+    assert_eq!(config["train"]["batch_size"], 4);
+
+    // A run folder with checkpoints is not overwritten.
+    let again = train(&data, &a, &["--steps", "6"]);
+    assert!(!again.status.success());
+    assert!(stderr(&again).contains("--resume"), "{}", stderr(&again));
+
+    // Stopped at 3 and resumed to 6: the same losses, step for step.
+    let b = tmp.path().join("b");
+    assert!(train(&data, &b, &["--steps", "3"]).status.success());
+    let resumed = train(&data, &b, &["--steps", "6", "--resume"]);
+    assert!(resumed.status.success(), "{}", stderr(&resumed));
+    assert_eq!(
+        losses(&b),
+        metrics,
+        "resumed run differs from the uninterrupted one"
+    );
+
+    // A corrupt newer checkpoint is passed over with a warning.
+    std::fs::write(b.join("ckpt-9.safetensors"), b"truncated").unwrap();
+    let past_corrupt = train(&data, &b, &["--steps", "7", "--resume"]);
+    assert!(past_corrupt.status.success(), "{}", stderr(&past_corrupt));
+    assert!(
+        stderr(&past_corrupt).contains("ckpt-9.safetensors"),
+        "{}",
+        stderr(&past_corrupt)
+    );
+    assert_eq!(losses(&b).len(), 7);
+
+    // --resume on a folder without checkpoints starts afresh.
+    let c = tmp.path().join("c");
+    let fresh = train(&data, &c, &["--steps", "1", "--resume"]);
+    assert!(fresh.status.success(), "{}", stderr(&fresh));
+    assert!(c.join("ckpt-1.safetensors").is_file());
+
+    // The exported V runs in ssv-infer (exit 1: the broken file is reported, the rest go on).
+    let infer = Command::new(common::binary("ssv-infer"))
+        .args(["predict", "--recursive", "--model"])
+        .arg(a.join("v-latest.safetensors"))
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert_eq!(infer.status.code(), Some(1), "{}", stderr(&infer));
+    let lines: Vec<Value> = String::from_utf8_lossy(&infer.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 16);
+    assert!(lines
+        .iter()
+        .all(|l| l["azimuth_deg"].as_f64().is_some_and(f64::is_finite)));
+}
+
+#[test]
+fn bad_inputs_get_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("a.png"), b"garbage").unwrap();
+    let out = train(&empty, &tmp.path().join("run"), &["--steps", "2"]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains(empty.to_str().unwrap()),
+        "names the folder: {}",
+        stderr(&out)
+    );
+
+    let cfg = tmp.path().join("bad.json");
+    std::fs::write(&cfg, r#"{"batch": 3}"#).unwrap();
+    let out = train(
+        &empty,
+        &tmp.path().join("run2"),
+        &["--steps", "2", "--config", cfg.to_str().unwrap()],
+    );
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("bad.json"), "{}", stderr(&out));
+}
+
+#[test]
+fn presets_and_bench() {
+    let out = ssv_train(&["presets", "--json"]);
+    assert!(out.status.success());
+    let table: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for name in ["paper", "paper-car", "official", "small", "tiny"] {
+        let p = &table[name];
+        assert!(
+            p["resolution"].as_u64().is_some() && p["s_gmacs"].as_f64().is_some(),
+            "{name}: {p}"
+        );
+    }
+    assert_eq!(table["paper-car"]["style_dim"], 200);
+    assert!((table["official"]["v_gmacs"].as_f64().unwrap() - 20.88).abs() < 0.01);
+
+    let out = ssv_train(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "4",
+        "--repeats",
+        "1",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for part in [
+        "iteration",
+        "v_forward_backward",
+        "gradient_penalty",
+        "s_forward_backward",
+    ] {
+        assert!(
+            report[part]["median_s"].as_f64().is_some_and(|s| s > 0.0),
+            "{part}: {report}"
+        );
+        assert!(
+            report[part]["peak_mib"].as_f64().is_some_and(|m| m > 0.0),
+            "{part}: {report}"
+        );
+    }
+}
