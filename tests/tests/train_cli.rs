@@ -258,3 +258,89 @@ fn presets_and_bench() {
         );
     }
 }
+
+/// Waits until the run has logged at least `lines` steps.
+fn wait_for_steps(run: &Path, lines: usize) {
+    let start = std::time::Instant::now();
+    loop {
+        let n = std::fs::read_to_string(run.join("metrics.jsonl")).map_or(0, |s| s.lines().count());
+        if n >= lines {
+            return;
+        }
+        assert!(start.elapsed().as_secs() < 300, "the run made no progress");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
+fn signal(child: &std::process::Child, name: &str) {
+    let status = Command::new("kill")
+        .args([name, &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+#[test]
+fn interrupt_saves_and_a_killed_run_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("images");
+    image_folder(&data);
+    let run = tmp.path().join("run");
+    let args = |steps: &str| {
+        let mut cmd = Command::new(common::binary("ssv-train"));
+        cmd.args([
+            "train",
+            "--preset",
+            "tiny",
+            "--batch-size",
+            "2",
+            "--checkpoint-every",
+            "1000",
+            "--visuals-every",
+            "1000",
+            "--steps",
+            steps,
+            "--data",
+        ])
+        .arg(&data)
+        .arg("--out")
+        .arg(&run)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped());
+        cmd
+    };
+
+    // Ctrl-C: the current step finishes, a checkpoint is written, exit status 130.
+    let child = args("100000").spawn().unwrap();
+    wait_for_steps(&run, 2);
+    signal(&child, "-INT");
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "{}", stderr(&out));
+    let logged = losses(&run).len() as u64;
+    assert!(
+        run.join(format!("ckpt-{logged}.safetensors")).is_file(),
+        "{}",
+        stderr(&out)
+    );
+
+    // SIGKILL at an arbitrary moment: whatever is on disk still resumes.
+    let child = args("100000").arg("--resume").spawn().unwrap();
+    wait_for_steps(&run, logged as usize + 2);
+    signal(&child, "-KILL");
+    let _ = child.wait_with_output().unwrap();
+    let leftovers: Vec<String> = std::fs::read_dir(&run)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("ckpt-"))
+        .collect();
+    assert!(!leftovers.is_empty());
+    let target = (logged + 1).to_string();
+    let out = args(&target).arg("--resume").output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains(&format!("at step {logged}")),
+        "{}",
+        stderr(&out)
+    );
+    assert!(run.join(format!("ckpt-{target}.safetensors")).is_file());
+}
