@@ -198,8 +198,10 @@ impl ModelConfig {
             s: Some(SConfig {
                 style_half: 32,
                 mapping_layers: 4,
-                blocks3d: vec![128, 128, 64],
-                post_rotation: vec![64, 64, 32, 32],
+                // Narrow at 16^3, where a 3D conv costs 4096 positions x 27 taps: S is
+                // about 1.2 GMACs, so a CPU training step is not all S.
+                blocks3d: vec![128, 64, 32],
+                post_rotation: vec![32, 32, 16, 16],
                 projection_channels: 256,
                 blocks2d: vec![128, 64, 32],
             }),

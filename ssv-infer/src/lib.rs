@@ -17,6 +17,8 @@
 //!
 //! The `ssv-infer` binary (`src/main.rs`) is a thin command line over this library.
 
+#[cfg(feature = "mimalloc")]
+pub mod allocator;
 pub mod bench;
 pub mod error;
 pub mod info;

@@ -15,6 +15,9 @@ use ssv_core::ModelConfig;
 use ssv_train::session::{self, Overrides, TrainOptions};
 use ssv_train::TrainConfig;
 
+// Training allocates and frees large tensors at a high rate: with memory going back to the OS
+// on free, zeroing fresh pages took about half the CPU time of a `small` step. See
+// `ssv_infer::allocator`.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -115,6 +118,7 @@ fn preset(name: &str) -> Result<ModelConfig> {
 }
 
 fn main() -> ExitCode {
+    ssv_infer::allocator::keep_freed_memory();
     // Read by candle once per thread at its first backward, so it must be set before any
     // thread starts: without it the gradient penalty's double backward is silently wrong.
     std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
@@ -280,8 +284,8 @@ fn presets(json: bool) -> Result<ExitCode> {
         for (name, v) in &table {
             println!(
                 "{name:<10} {:>10} {:>10} {:>10.3} {:>10.3}",
-                v["resolution"],
-                v["style_dim"],
+                v["resolution"].as_u64().unwrap_or(0),
+                v["style_dim"].as_u64().unwrap_or(0),
                 v["v_gmacs"].as_f64().unwrap_or(0.0),
                 v["s_gmacs"].as_f64().unwrap_or(0.0)
             );
