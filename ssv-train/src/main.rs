@@ -190,15 +190,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
             device: kind,
             config,
         } => {
-            let mut train_config = match &config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path)
-                        .with_context(|| format!("{}", path.display()))?;
-                    serde_json::from_str::<TrainConfig>(&text)
-                        .with_context(|| format!("{}: not a training config", path.display()))?
-                }
-                None => TrainConfig::default(),
-            };
+            let file_config =
+                match &config {
+                    Some(path) => {
+                        let text = std::fs::read_to_string(path)
+                            .with_context(|| format!("{}", path.display()))?;
+                        Some(serde_json::from_str::<TrainConfig>(&text).with_context(|| {
+                            format!("{}: not a training config", path.display())
+                        })?)
+                    }
+                    None => None,
+                };
+            let mut train_config = file_config.clone().unwrap_or_default();
             if let Some(b) = batch_size {
                 train_config.batch_size = b;
             }
@@ -231,7 +234,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 resume,
                 init,
                 seed,
-                overrides: Overrides { lr, batch_size },
+                overrides: Overrides {
+                    config: file_config,
+                    lr,
+                    batch_size,
+                },
                 progress: std::io::stderr().is_terminal(),
             };
             let summary = session::train(&options, &device(kind)?, &stop)?;

@@ -47,6 +47,8 @@ pub struct TrainOptions {
 /// Command-line values that replace a resumed run's saved ones.
 #[derive(Debug, Clone, Default)]
 pub struct Overrides {
+    /// A `--config` file: replaces the saved config as a whole.
+    pub config: Option<TrainConfig>,
     pub lr: Option<f64>,
     pub batch_size: Option<usize>,
 }
@@ -106,7 +108,12 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
                     ),
                 });
             }
-            let mut config = saved_config(ckpt).unwrap_or_else(|| options.config.clone());
+            let mut config = options
+                .overrides
+                .config
+                .clone()
+                .or_else(|| saved_config(ckpt))
+                .unwrap_or_else(|| options.config.clone());
             if let Some(lr) = options.overrides.lr {
                 config.adam.lr = lr;
             }
