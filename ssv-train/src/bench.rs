@@ -34,8 +34,10 @@ pub struct BenchReport {
     pub v_forward_backward: PartTiming,
     /// The gradient penalty alone: forward, input gradient, double backward, Adam.
     pub gradient_penalty: PartTiming,
-    /// The S step: triple batch and flip images, V frozen, backward, Adam, moving average.
+    /// S forward + backward + Adam on B images (a mean-square loss): the yardstick's "S".
     pub s_forward_backward: PartTiming,
+    /// The whole S step: triple batch and flip images (about 1.33 B), V frozen, Adam, EMA.
+    pub s_step: PartTiming,
     pub images_per_s: f64,
 }
 
@@ -110,7 +112,12 @@ pub fn bench(
         Ok(())
     })?;
 
-    let s_forward_backward = time(repeats, || trainer.s_step(batch_size).map(|_| ()))?;
+    let s_forward_backward = time(repeats, || {
+        let images = trainer.s.forward(&synth.rotations, &synth.styles)?;
+        trainer.opt_s.step(&images.sqr()?.mean_all()?.backward()?)?;
+        Ok(())
+    })?;
+    let s_step = time(repeats, || trainer.s_step(batch_size).map(|_| ()))?;
 
     Ok(BenchReport {
         preset: model.preset.clone(),
@@ -123,5 +130,6 @@ pub fn bench(
         v_forward_backward,
         gradient_penalty,
         s_forward_backward,
+        s_step,
     })
 }

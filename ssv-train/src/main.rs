@@ -163,6 +163,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     ("V forward+backward", &report.v_forward_backward),
                     ("gradient penalty", &report.gradient_penalty),
                     ("S forward+backward", &report.s_forward_backward),
+                    ("S step", &report.s_step),
                 ] {
                     println!(
                         "{name:<22} {:>10.3} {:>10.3} {:>10.0}",

@@ -247,6 +247,7 @@ fn presets_and_bench() {
         "v_forward_backward",
         "gradient_penalty",
         "s_forward_backward",
+        "s_step",
     ] {
         assert!(
             report[part]["median_s"].as_f64().is_some_and(|s| s > 0.0),
