@@ -4,7 +4,8 @@
 //! alike. Prints medians of the repeats.
 //!
 //! `cargo bench -p ssv-core --bench conv [-- SECTION...]`, sections: `gemm`, `layers`, `algo`,
-//! `batch16`, `backward`, `fused`, `net` (all of them by default), `net1` (`net` at batch 1).
+//! `batch16`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
+//! (all of them by default), `net1` (`net` at batch 1).
 
 use candle_core::{Device, Result, Tensor, Var};
 use ssv_core::layers::activation::leaky_relu;
@@ -392,6 +393,53 @@ fn net_table(batch_one_only: bool) -> Result<()> {
     Ok(())
 }
 
+/// Per official layer, CPU seconds (all threads, schedstat) of the conv as `Auto` runs it, of
+/// the direct kernel, and of one matmul of the same FLOPs: robust to a loaded host.
+fn cpu_table(batch: usize) -> Result<()> {
+    println!("\n## official V, batch {batch}: CPU ms (GFLOP per CPU s)");
+    println!("| layer | conv (auto) | direct | matmul | auto/matmul |");
+    println!("|---|---|---|---|---|");
+    let (mut tc, mut tf, mut tm) = (0., 0., 0.);
+    for l @ &(ci, co, k, p, h) in &OFFICIAL[1..] {
+        let flops = 2. * macs(l) * batch as f64;
+        let x = randn(&[batch, ci, h, h])?;
+        let w = randn(&[co, ci, k, k])?;
+        let o = h + 2 * p + 1 - k;
+        let a = randn(&[co, ci * k * k])?;
+        let b = randn(&[ci * k * k, batch * o * o])?;
+        let t = race_cpu(
+            reps_for(flops, 0.5),
+            &mut [
+                &mut || sync(&conv2d(&x, &w, p)?),
+                &mut || sync(&conv2d_with_algo(&x, &w, p, Conv2dAlgo::Direct)?),
+                &mut || sync(&a.matmul(&b)?),
+            ],
+        )?;
+        let g = |s: f64| flops / s / 1e9;
+        println!(
+            "| {ci}->{co} {k}x{k} @{h} | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.2} |",
+            t[0].1 * 1e3,
+            g(t[0].1),
+            t[1].1 * 1e3,
+            g(t[1].1),
+            t[2].1 * 1e3,
+            g(t[2].1),
+            t[0].1 / t[2].1
+        );
+        tc += t[0].1;
+        tf += t[1].1;
+        tm += t[2].1;
+    }
+    println!(
+        "| all | {:.1} | {:.1} | {:.1} | {:.2} |",
+        tc * 1e3,
+        tf * 1e3,
+        tm * 1e3,
+        tc / tm
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args()
         .skip(1)
@@ -427,6 +475,10 @@ fn main() -> Result<()> {
     }
     if run("fused") {
         fused_table()?;
+    }
+    if run("cpu") {
+        cpu_table(1)?;
+        cpu_table(16)?;
     }
     if run("net") || run("net1") {
         net_table(!run("net"))?;

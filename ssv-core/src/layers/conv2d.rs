@@ -63,6 +63,17 @@ pub enum Conv2dAlgo {
     Explicit,
     /// kh*kw GEMMs per image on strided views of the padded input, no im2col.
     Implicit,
+    /// The forward pass as a direct convolution (AVX-512, f32; else [`Conv2dAlgo::Implicit`]),
+    /// its gradients as [`Conv2dAlgo::Implicit`].
+    Direct,
+}
+
+/// [`Conv2dAlgo`] resolved for one op.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Path {
+    Explicit,
+    Implicit,
+    Direct,
 }
 
 /// Sizes of one convolution, whichever of its three tensors they were read from.
@@ -223,15 +234,25 @@ impl ConvOp {
         Self { kind, ..*self }
     }
 
-    fn explicit(&self, g: &Geom) -> bool {
+    fn path<T: Elem>(&self, g: &Geom) -> Path {
         match self.algo {
             Conv2dAlgo::Auto => {
                 // A 1x1 unpadded conv already is one GEMM on the input as it lies.
                 let pointwise = g.taps() == 1 && g.pad == 0;
-                !pointwise && g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_COLUMNS
+                if !pointwise && g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_COLUMNS {
+                    Path::Explicit
+                } else if !pointwise && T::has_direct() {
+                    // Large maps: the direct kernel reads the padded image in place, where
+                    // gemm would pack each tap's shifted copy of it first.
+                    Path::Direct
+                } else {
+                    Path::Implicit
+                }
             }
-            Conv2dAlgo::Explicit => true,
-            Conv2dAlgo::Implicit => false,
+            Conv2dAlgo::Explicit => Path::Explicit,
+            Conv2dAlgo::Implicit => Path::Implicit,
+            Conv2dAlgo::Direct if T::has_direct() => Path::Direct,
+            Conv2dAlgo::Direct => Path::Implicit,
         }
     }
 
@@ -244,7 +265,16 @@ impl ConvOp {
     }
 
     fn run<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
-        let explicit = self.explicit(g);
+        // Called from outside the thread pool, each parallel region below (every gemm, the
+        // im2col) would hand its work to the pool and wait: a wake-up and a sleep each time,
+        // which costs small layers up to a fifth of their time. Moving the whole op onto a
+        // worker once turns those regions into plain work-stealing.
+        rayon::scope(|_| self.run_on_worker(g, a, b))
+    }
+
+    fn run_on_worker<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
+        let path = self.path::<T>(g);
+        let explicit = path == Path::Explicit;
         if g.batch == 0 {
             // An empty batch: no images to convolve, and a zero weight gradient.
             let shape: Shape = match self.kind {
@@ -256,7 +286,7 @@ impl ConvOp {
         }
         match self.kind {
             Kind::Forward => (
-                forward_cpu(g, a, b, explicit),
+                forward_cpu(g, a, b, path),
                 (g.batch, g.c_out, g.ho(), g.wo()).into(),
             ),
             Kind::InputGrad => (
@@ -347,9 +377,58 @@ fn contiguous<'a, T>(data: &'a [T], layout: &Layout) -> Result<&'a [T]> {
 }
 
 /// The element types gemm runs on.
-trait Elem: WithDType {}
-impl Elem for f32 {}
+trait Elem: WithDType {
+    /// Whether [`Elem::correlate_direct`] has a kernel for this type on this CPU.
+    fn has_direct() -> bool {
+        false
+    }
+
+    /// Weights (rows, k) in the direct kernel's layout.
+    fn pack_direct(_w: &[Self], _rows: usize, _k: usize) -> Vec<Self> {
+        unreachable!("no direct kernel")
+    }
+
+    /// `dst[r, n] = sum_k w[r, k] * src[offsets[k] + n]` for r < rows, n < len.
+    #[allow(clippy::too_many_arguments)]
+    fn correlate_direct(
+        _src: &[Self],
+        _offsets: &[usize],
+        _packed: &[Self],
+        _shape: (usize, usize),
+        _dst: &mut [Self],
+        _dst_rs: usize,
+        _parallel: bool,
+    ) {
+        unreachable!("no direct kernel")
+    }
+}
+
 impl Elem for f64 {}
+
+impl Elem for f32 {
+    #[cfg(target_arch = "x86_64")]
+    fn has_direct() -> bool {
+        is_x86_feature_detected!("avx512f")
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn pack_direct(w: &[f32], rows: usize, k: usize) -> Vec<f32> {
+        direct::pack(w, rows, k)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn correlate_direct(
+        src: &[f32],
+        offsets: &[usize],
+        packed: &[f32],
+        shape: (usize, usize),
+        dst: &mut [f32],
+        dst_rs: usize,
+        parallel: bool,
+    ) {
+        direct::correlate(src, offsets, packed, shape, dst, dst_rs, parallel)
+    }
+}
 
 /// A strided matrix inside a slice: element (r, c) at `offset + r * rs + c * cs`.
 #[derive(Debug, Clone, Copy)]
@@ -529,26 +608,30 @@ fn tap_major<T: Elem>(g: &Geom, w: &[T]) -> Vec<T> {
         .collect()
 }
 
+/// The product of one image's kernel taps with its padded source: `engine(src, (hs, ws),
+/// dst, dst_rs, len)` fills the first `len` columns of each row of `dst`, on the padded-width
+/// grid.
+type Engine<'a, T> = dyn Fn(&[T], (usize, usize), &mut [T], usize, usize) + Sync + 'a;
+
 /// One image of `out (rows, hs-kh+1, ws-kw+1) = sum_(i,j) tap(i,j) * shift_(i,j)(pad(src))`,
-/// `src` being (channels, h, w).
-#[allow(clippy::too_many_arguments)]
+/// `src` being (channels, h, w): pads, lets `engine` compute on the padded-width grid, and
+/// drops the wrapped-around columns.
 fn correlate_image<T: Elem>(
     src: &[T],
-    (h, w): (usize, usize),
+    (c, h, w): (usize, usize, usize),
     pad: (isize, isize),
-    taps: &Taps<T>,
+    (rows, kh, kw): (usize, usize, usize),
+    engine: &Engine<T>,
     out: &mut [T],
     scratch: &mut Scratch<T>,
-    par: Parallelism,
 ) {
-    let (rows, c) = (taps.views[0].rows, taps.views[0].cols);
     let (src, hs, ws) = if pad == (0, 0) {
         (src, h, w)
     } else {
         let (hs, ws) = pad_into(src, (c, h, w), pad, &mut scratch.padded);
         (&scratch.padded[..], hs, ws)
     };
-    let (ho, wo) = (hs + 1 - taps.kh, ws + 1 - taps.kw);
+    let (ho, wo) = (hs + 1 - kh, ws + 1 - kw);
     // Output columns live on the padded-width grid; the last row needs only `wo` of them.
     let len = (ho - 1) * ws + wo;
     let dense = wo == ws;
@@ -558,19 +641,30 @@ fn correlate_image<T: Elem>(
         scratch.wide.resize(rows * len, T::from_f64(0.));
         (&mut scratch.wide[..], len)
     };
-    for i in 0..taps.kh {
-        for j in 0..taps.kw {
-            let t = i * taps.kw + j;
-            let shifted = View::dense(i * ws + j, c, len, hs * ws);
-            let dv = View::dense(0, rows, len, dst_rs);
-            let tap = (taps.weight, taps.views[t]);
-            matmul((&mut *dst, dv), tap, (src, shifted), t > 0, par);
-        }
-    }
+    engine(src, (hs, ws), dst, dst_rs, len);
     if !dense {
         for (row, o) in out.chunks_exact_mut(wo).enumerate() {
             let s = (row / ho) * len + (row % ho) * ws;
             o.copy_from_slice(&scratch.wide[s..s + wo]);
+        }
+    }
+}
+
+/// The implicit-GEMM engine: one GEMM per tap on a strided view of the padded source.
+fn tap_gemms<'a, T: Elem>(
+    taps: &'a Taps<'a, T>,
+    par: Parallelism,
+) -> impl Fn(&[T], (usize, usize), &mut [T], usize, usize) + Sync + 'a {
+    move |src, (hs, ws), dst, dst_rs, len| {
+        let (rows, c) = (taps.views[0].rows, taps.views[0].cols);
+        for i in 0..taps.kh {
+            for j in 0..taps.kw {
+                let t = i * taps.kw + j;
+                let shifted = View::dense(i * ws + j, c, len, hs * ws);
+                let dv = View::dense(0, rows, len, dst_rs);
+                let tap = (taps.weight, taps.views[t]);
+                matmul((&mut *dst, dv), tap, (src, shifted), t > 0, par);
+            }
         }
     }
 }
@@ -719,31 +813,61 @@ fn swap_outer<T: Elem>(v: &[T], (a, b, s): (usize, usize, usize)) -> Cow<'_, [T]
     Cow::Owned(out)
 }
 
-fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], explicit: bool) -> Vec<T> {
+fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
     let (spatial, k) = (g.ho() * g.wo(), g.c_in * g.taps());
-    if explicit {
-        let n = g.batch * spatial;
-        let (col, mut y) = (im2col(g, x), vec![T::from_f64(0.); g.c_out * n]);
-        let dst = (&mut y[..], View::dense(0, g.c_out, n, n));
-        let lhs = (w, View::dense(0, g.c_out, k, k));
-        matmul(
-            dst,
-            lhs,
-            (&col[..], View::dense(0, k, n, n)),
-            false,
-            gemm_threads(),
-        );
-        return swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned();
-    }
-    let wt = tap_major(g, w);
-    let taps = Taps::forward(g, &wt);
     let pad = (g.pad as isize, g.pad as isize);
-    per_image(
-        g.batch,
-        (x, g.c_in * g.h * g.w),
-        g.c_out * spatial,
-        |x, y, s, par| correlate_image(x, (g.h, g.w), pad, &taps, y, s, par),
-    )
+    let (shape, kernel) = ((g.c_in, g.h, g.w), (g.c_out, g.kh, g.kw));
+    match path {
+        Path::Explicit => {
+            let n = g.batch * spatial;
+            let (col, mut y) = (im2col(g, x), vec![T::from_f64(0.); g.c_out * n]);
+            let dst = (&mut y[..], View::dense(0, g.c_out, n, n));
+            let lhs = (w, View::dense(0, g.c_out, k, k));
+            let rhs = (&col[..], View::dense(0, k, n, n));
+            matmul(dst, lhs, rhs, false, gemm_threads());
+            swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned()
+        }
+        Path::Implicit => {
+            let wt = tap_major(g, w);
+            let taps = Taps::forward(g, &wt);
+            per_image(
+                g.batch,
+                (x, g.c_in * g.h * g.w),
+                g.c_out * spatial,
+                |x, y, s, par| correlate_image(x, shape, pad, kernel, &tap_gemms(&taps, par), y, s),
+            )
+        }
+        Path::Direct => {
+            // The weight's rows are (ci, i, j)-ordered, like these source offsets.
+            let (hs, ws) = (g.hp(), g.wp());
+            let offsets: Vec<usize> = (0..g.c_in)
+                .flat_map(|c| {
+                    (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hs + i) * ws + j))
+                })
+                .collect();
+            let packed = T::pack_direct(w, g.c_out, k);
+            per_image(
+                g.batch,
+                (x, g.c_in * g.h * g.w),
+                g.c_out * spatial,
+                |x, y, s, par| {
+                    let parallel = !matches!(par, Parallelism::None);
+                    let engine = |src: &[T], _: (usize, usize), dst: &mut [T], dst_rs, len| {
+                        T::correlate_direct(
+                            src,
+                            &offsets,
+                            &packed,
+                            (g.c_out, len),
+                            dst,
+                            dst_rs,
+                            parallel,
+                        )
+                    };
+                    correlate_image(x, shape, pad, kernel, &engine, y, s)
+                },
+            )
+        }
+    }
 }
 
 /// dx: the explicit path's W^T * G then col2im, or else the full correlation of the output
@@ -776,7 +900,10 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], explicit: bool) -> Vec
         g.batch,
         (grad, g.c_out * ho * wo),
         g.c_in * g.h * g.w,
-        |gy, dx, s, par| correlate_image(gy, (ho, wo), pad, &taps, dx, s, par),
+        |gy, dx, s, par| {
+            let (shape, kernel) = ((g.c_out, ho, wo), (g.c_in, g.kh, g.kw));
+            correlate_image(gy, shape, pad, kernel, &tap_gemms(&taps, par), dx, s)
+        },
     )
 }
 
@@ -878,6 +1005,203 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], explicit: bool) -> Ve
         }
     }
     out
+}
+
+/// A direct-convolution kernel for f32 on AVX-512: the GEMM `dst = W * X` where row k of X is
+/// `src[offsets[k]..]`, read straight from the padded image with vector loads. gemm would pack
+/// X first, a copy that costs as much as the arithmetic when few output channels share each
+/// input (V's small preset); here only the weight is repacked, once per call.
+#[cfg(target_arch = "x86_64")]
+mod direct {
+    use rayon::prelude::*;
+    use std::arch::x86_64::*;
+
+    /// A tile is ROWS output channels by VECS 16-wide vectors of positions: 24 accumulators,
+    /// and per k, 3 loads and 8 broadcasts for 24 FMAs (measured best of 4x6, 6x4, 8x3, 12x2).
+    const ROWS: usize = 8;
+    const VECS: usize = 3;
+    /// Positions per task: enough tasks to share out at batch 1.
+    const CHUNK: usize = 16 * VECS * 4;
+    /// Source rows per slab: 256 channels of a 3x3 kernel. Measured on V's 64x64 layers
+    /// (`cargo bench -p ssv-core --bench conv -- cpu`): 2304 beat 576, 1152 and no slabs.
+    const KC: usize = 256 * 9;
+
+    /// (rows, k) -> (rows / ROWS, k, ROWS), zero-padded to whole blocks of rows.
+    pub fn pack(w: &[f32], rows: usize, k: usize) -> Vec<f32> {
+        let mut out = vec![0.; rows.div_ceil(ROWS) * k * ROWS];
+        for (r, row) in w.chunks_exact(k).take(rows).enumerate() {
+            let block = &mut out[(r / ROWS) * k * ROWS..][..k * ROWS];
+            for (kk, &v) in row.iter().enumerate() {
+                block[kk * ROWS + r % ROWS] = v;
+            }
+        }
+        out
+    }
+
+    /// `dst[r * dst_rs + n] = sum_k w[r, k] * src[offsets[k] + n]` for r < rows, n < len, with
+    /// `packed` from [`pack`].
+    pub fn correlate(
+        src: &[f32],
+        offsets: &[usize],
+        packed: &[f32],
+        (rows, len): (usize, usize),
+        dst: &mut [f32],
+        dst_rs: usize,
+        parallel: bool,
+    ) {
+        let (k, blocks) = (offsets.len(), rows.div_ceil(ROWS));
+        assert!(
+            is_x86_feature_detected!("avx512f"),
+            "direct conv needs AVX-512"
+        );
+        assert!(
+            offsets.iter().all(|&o| o + len <= src.len()),
+            "source too short"
+        );
+        assert!(
+            packed.len() == blocks * k * ROWS,
+            "weight not packed for {rows} x {k}"
+        );
+        assert!(
+            rows == 0 || dst.len() >= (rows - 1) * dst_rs + len,
+            "destination too short"
+        );
+        let (chunk, kc) = (CHUNK, KC);
+        let chunks = len.div_ceil(chunk);
+        let dst = SharedMut(dst.as_mut_ptr());
+        // A task is one chunk of positions for every row. Its source rows are taken `kc` at
+        // a time, and each such slab (kc rows of about `chunk` values) is reused from the L2
+        // cache by every block of output rows before the next slab is read; the partial sums
+        // wait in `dst`.
+        let task = |c: usize| {
+            let span = (c * chunk, ((c + 1) * chunk).min(len));
+            for k0 in (0..k).step_by(kc) {
+                let k1 = (k0 + kc).min(k);
+                for b in 0..blocks {
+                    let w = &packed[(b * k + k0) * ROWS..(b * k + k1) * ROWS];
+                    let rows = (rows - b * ROWS).min(ROWS);
+                    // SAFETY: AVX-512 is present and every read is below offsets[k] + len <=
+                    // src.len() (both asserted); task c reads and writes only the columns of
+                    // its chunk, inside dst (asserted), so tasks never touch the same element.
+                    unsafe {
+                        rows_span(
+                            src,
+                            &offsets[k0..k1],
+                            w,
+                            rows,
+                            span,
+                            dst.at(b * ROWS * dst_rs),
+                            dst_rs,
+                            k0 > 0,
+                        )
+                    }
+                }
+            }
+        };
+        if parallel {
+            (0..chunks).into_par_iter().for_each(task);
+        } else {
+            (0..chunks).for_each(task);
+        }
+    }
+
+    /// The output pointer, shared by tasks that write disjoint elements.
+    #[derive(Clone, Copy)]
+    struct SharedMut(*mut f32);
+    // SAFETY: only used by `correlate`'s tasks, whose writes are disjoint.
+    unsafe impl Send for SharedMut {}
+    unsafe impl Sync for SharedMut {}
+    impl SharedMut {
+        fn at(self, offset: usize) -> *mut f32 {
+            self.0.wrapping_add(offset)
+        }
+    }
+
+    const _: () = assert!(VECS == 3, "rows_span dispatches on 1..=3 vectors");
+
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn rows_span(
+        src: &[f32],
+        offsets: &[usize],
+        w: &[f32],
+        rows: usize,
+        (start, end): (usize, usize),
+        dst: *mut f32,
+        dst_rs: usize,
+        accumulate: bool,
+    ) {
+        let mut n0 = start;
+        while n0 < end {
+            let n = (end - n0).min(16 * VECS);
+            let vecs = n.div_ceil(16);
+            // Lanes of the last vector that hold positions (all 16 in full tiles).
+            let mask = (u32::MAX >> (32 - (n - 16 * (vecs - 1)))) as __mmask16;
+            let (s, d) = (src.as_ptr().add(n0), dst.add(n0));
+            match vecs {
+                1 => tile::<1>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
+                2 => tile::<2>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
+                _ => tile::<3>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
+            }
+            n0 += n;
+        }
+    }
+
+    /// ROWS x 16V outputs: per k, V loads of the source (the last one masked) and ROWS
+    /// broadcasts of the weight feed ROWS * V fused multiply-adds.
+    /// With `accumulate` the tile adds onto what `dst` holds (a later slab of source rows).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const V: usize>(
+        src: *const f32,
+        offsets: &[usize],
+        w: &[f32],
+        mask: __mmask16,
+        dst: *mut f32,
+        dst_rs: usize,
+        rows: usize,
+        accumulate: bool,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; ROWS];
+        if accumulate {
+            for (r, acc) in acc.iter_mut().enumerate().take(rows) {
+                for (v, a) in acc.iter_mut().enumerate() {
+                    let d = dst.add(r * dst_rs + 16 * v);
+                    *a = if v + 1 < V {
+                        _mm512_loadu_ps(d)
+                    } else {
+                        _mm512_maskz_loadu_ps(mask, d)
+                    };
+                }
+            }
+        }
+        for (wk, &o) in w.chunks_exact(ROWS).zip(offsets) {
+            let p = src.add(o);
+            let x: [__m512; V] = std::array::from_fn(|v| {
+                if v + 1 < V {
+                    _mm512_loadu_ps(p.add(16 * v))
+                } else {
+                    _mm512_maskz_loadu_ps(mask, p.add(16 * v))
+                }
+            });
+            for (acc, &wr) in acc.iter_mut().zip(wk) {
+                let b = _mm512_set1_ps(wr);
+                for (a, &x) in acc.iter_mut().zip(&x) {
+                    *a = _mm512_fmadd_ps(b, x, *a);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate().take(rows) {
+            for (v, &a) in acc.iter().enumerate() {
+                let d = dst.add(r * dst_rs + 16 * v);
+                if v + 1 < V {
+                    _mm512_storeu_ps(d, a)
+                } else {
+                    _mm512_mask_storeu_ps(d, mask, a)
+                }
+            }
+        }
+    }
 }
 
 /// Conv with equalized learning rate: the stored weight is N(0, 1) and is multiplied by
@@ -1110,7 +1434,11 @@ pub(crate) mod tests {
             .install(f)
     }
 
-    const ALGOS: [Conv2dAlgo; 2] = [Conv2dAlgo::Explicit, Conv2dAlgo::Implicit];
+    const ALGOS: [Conv2dAlgo; 3] = [
+        Conv2dAlgo::Explicit,
+        Conv2dAlgo::Implicit,
+        Conv2dAlgo::Direct,
+    ];
 
     #[test]
     fn forward_matches_naive_loops() {
@@ -1134,6 +1462,25 @@ pub(crate) mod tests {
                     let rtol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
                     assert_close(&flat(&y), &want, rtol, &what);
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn direct_forward_matches_naive_loops_across_slabs_chunks_and_row_blocks() {
+        // 260 * 9 source rows: two slabs; 10 output channels: a partial block of rows; a
+        // 20x20 map: several chunks of positions, shared out at B = 1, per image at B = 2.
+        let (ci, co, h, w, p) = (260, 10, 20, 20, 1);
+        for (b, threads) in [(1, 2), (2, 2), (1, 1)] {
+            let x = values(b * ci * h * w, 7);
+            let wt = values(co * ci * 9, 8);
+            let (want, shape) = naive_conv(&x, [b, ci, h, w], &wt, [co, ci, 3, 3], p);
+            let xt = tensor(&x, &[b, ci, h, w]).to_dtype(DType::F32).unwrap();
+            let wt = tensor(&wt, &[co, ci, 3, 3]).to_dtype(DType::F32).unwrap();
+            for algo in [Conv2dAlgo::Direct, Conv2dAlgo::Auto] {
+                let y = in_pool(threads, || conv2d_with_algo(&xt, &wt, p, algo)).unwrap();
+                assert_eq!(y.dims(), shape);
+                assert_close(&flat(&y), &want, 1e-5, &format!("{algo:?} B{b} t{threads}"));
             }
         }
     }

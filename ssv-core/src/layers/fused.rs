@@ -47,9 +47,14 @@ impl CustomOp1 for InstanceNormLeakyRelu {
             bail!("{}: input must be contiguous", self.name())
         };
         let plane = layout.dims()[2..].iter().product::<usize>();
+        // One hand-over to the thread pool for the whole op (see conv2d's `ConvOp::run`).
         let out = match storage {
-            CpuStorage::F32(x) => CpuStorage::F32(normalize_planes(&x[start..end], plane)),
-            CpuStorage::F64(x) => CpuStorage::F64(normalize_planes(&x[start..end], plane)),
+            CpuStorage::F32(x) => {
+                CpuStorage::F32(rayon::scope(|_| normalize_planes(&x[start..end], plane)))
+            }
+            CpuStorage::F64(x) => {
+                CpuStorage::F64(rayon::scope(|_| normalize_planes(&x[start..end], plane)))
+            }
             _ => bail!("{}: f32 or f64 expected", self.name()),
         };
         Ok((out, layout.shape().clone()))
