@@ -394,7 +394,7 @@ trait Elem: WithDType {
         _src: &[Self],
         _offsets: &[usize],
         _packed: &[Self],
-        _shape: (usize, usize),
+        _shape: (usize, usize, usize, usize),
         _dst: &mut [Self],
         _dst_rs: usize,
         _parallel: bool,
@@ -421,7 +421,7 @@ impl Elem for f32 {
         src: &[f32],
         offsets: &[usize],
         packed: &[f32],
-        shape: (usize, usize),
+        shape: (usize, usize, usize, usize),
         dst: &mut [f32],
         dst_rs: usize,
         parallel: bool,
@@ -851,19 +851,18 @@ fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
                 (x, g.c_in * g.h * g.w),
                 g.c_out * spatial,
                 |x, y, s, par| {
-                    let parallel = !matches!(par, Parallelism::None);
-                    let engine = |src: &[T], _: (usize, usize), dst: &mut [T], dst_rs, len| {
-                        T::correlate_direct(
-                            src,
-                            &offsets,
-                            &packed,
-                            (g.c_out, len),
-                            dst,
-                            dst_rs,
-                            parallel,
-                        )
-                    };
-                    correlate_image(x, shape, pad, kernel, &engine, y, s)
+                    // Straight into the output: the kernel skips the wrapped-around columns.
+                    let (hs, ws) = pad_into(x, (g.c_in, g.h, g.w), pad, &mut s.padded);
+                    debug_assert_eq!((hs, ws), (g.hp(), g.wp()));
+                    T::correlate_direct(
+                        &s.padded,
+                        &offsets,
+                        &packed,
+                        (g.c_out, g.ho(), g.wo(), ws),
+                        y,
+                        spatial,
+                        !matches!(par, Parallelism::None),
+                    )
                 },
             )
         }
@@ -1044,12 +1043,15 @@ mod direct {
         src: &[f32],
         offsets: &[usize],
         packed: &[f32],
-        (rows, len): (usize, usize),
+        (rows, ho, wo, ws): (usize, usize, usize, usize),
         dst: &mut [f32],
         dst_rs: usize,
         parallel: bool,
     ) {
         let (k, blocks) = (offsets.len(), rows.div_ceil(ROWS));
+        // Source positions of the output grid's last row end here.
+        let len = ho.saturating_sub(1) * ws + wo;
+        assert!(wo <= ws, "output row wider than the source row");
         assert!(
             is_x86_feature_detected!("avx512f"),
             "direct conv needs AVX-512"
@@ -1063,37 +1065,42 @@ mod direct {
             "weight not packed for {rows} x {k}"
         );
         assert!(
-            rows == 0 || dst.len() >= (rows - 1) * dst_rs + len,
+            rows == 0 || dst.len() >= (rows - 1) * dst_rs + ho * wo,
             "destination too short"
         );
         let (chunk, kc) = (CHUNK, KC);
-        let chunks = len.div_ceil(chunk);
+        // Whole output rows per task.
+        let per = (chunk / wo.max(1)).max(1);
+        let chunks = ho.div_ceil(per);
         let dst = SharedMut(dst.as_mut_ptr());
         // A task is one chunk of positions for every row. Its source rows are taken `kc` at
         // a time, and each such slab (kc rows of about `chunk` values) is reused from the L2
         // cache by every block of output rows before the next slab is read; the partial sums
         // wait in `dst`.
         let task = |c: usize| {
-            let span = (c * chunk, ((c + 1) * chunk).min(len));
+            let ys = c * per..((c + 1) * per).min(ho);
             for k0 in (0..k).step_by(kc) {
                 let k1 = (k0 + kc).min(k);
                 for b in 0..blocks {
                     let w = &packed[(b * k + k0) * ROWS..(b * k + k1) * ROWS];
                     let rows = (rows - b * ROWS).min(ROWS);
-                    // SAFETY: AVX-512 is present and every read is below offsets[k] + len <=
-                    // src.len() (both asserted); task c reads and writes only the columns of
-                    // its chunk, inside dst (asserted), so tasks never touch the same element.
-                    unsafe {
-                        rows_span(
-                            src,
-                            &offsets[k0..k1],
-                            w,
-                            rows,
-                            span,
-                            dst.at(b * ROWS * dst_rs),
-                            dst_rs,
-                            k0 > 0,
-                        )
+                    for y in ys.clone() {
+                        // SAFETY: AVX-512 is present and every read is below offsets[k] +
+                        // (ho - 1) * ws + wo <= src.len() (both asserted); task c reads and
+                        // writes only its output rows ys, inside dst (asserted), so tasks never
+                        // touch the same element.
+                        unsafe {
+                            rows_span(
+                                src,
+                                &offsets[k0..k1],
+                                w,
+                                rows,
+                                (y * ws, y * wo, wo),
+                                dst.at(b * ROWS * dst_rs),
+                                dst_rs,
+                                k0 > 0,
+                            )
+                        }
                     }
                 }
             }
@@ -1126,24 +1133,25 @@ mod direct {
         offsets: &[usize],
         w: &[f32],
         rows: usize,
-        (start, end): (usize, usize),
+        (s0, d0, len): (usize, usize, usize),
         dst: *mut f32,
         dst_rs: usize,
         accumulate: bool,
     ) {
-        let mut n0 = start;
-        while n0 < end {
-            let n = (end - n0).min(16 * VECS);
-            let vecs = n.div_ceil(16);
+        // The row in about equal tiles of whole vectors (64 = 32 + 32, not 48 + 16).
+        let (total, tiles) = (len.div_ceil(16), len.div_ceil(16 * VECS));
+        for t in 0..tiles {
+            let (v0, v1) = (total * t / tiles, total * (t + 1) / tiles);
+            let (n0, n) = (16 * v0, (16 * v1).min(len) - 16 * v0);
+            let vecs = v1 - v0;
             // Lanes of the last vector that hold positions (all 16 in full tiles).
             let mask = (u32::MAX >> (32 - (n - 16 * (vecs - 1)))) as __mmask16;
-            let (s, d) = (src.as_ptr().add(n0), dst.add(n0));
+            let (s, d) = (src.as_ptr().add(s0 + n0), dst.add(d0 + n0));
             match vecs {
                 1 => tile::<1>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
                 2 => tile::<2>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
                 _ => tile::<3>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
             }
-            n0 += n;
         }
     }
 
