@@ -165,11 +165,39 @@ fn l_fc_by_hand_and_detached() {
     assert_eq!(flipped, [2., 1., 0., 5., 4., 3.]);
 }
 
-/// The tiny preset's V in f64, with fixed weights.
+/// N(0, 1) values from a fixed seed: finite differences across a leaky-ReLU kink would fail
+/// at random, so every input of these tests is reproducible.
+fn seeded(shape: (usize, usize, usize, usize), seed: u64) -> Tensor {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n = shape.0 * shape.1 * shape.2 * shape.3;
+    let v: Vec<f64> = (0..n)
+        .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+        .collect();
+    Tensor::from_vec(v, shape, &CPU).unwrap()
+}
+
+/// The tiny preset's V in f64, with weights drawn from a fixed seed.
 fn tiny_v() -> (VarMap, ViewpointNet) {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
     let vars = VarMap::new();
     let cfg = ModelConfig::tiny().v;
     let v = ViewpointNet::new(&cfg, VarBuilder::from_varmap(&vars, DType::F64, &CPU)).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
+    let data = vars.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names.into_iter().filter(|n| n.ends_with("weight")) {
+        let var = &data[name];
+        let w: Vec<f64> = (0..var.elem_count())
+            .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+            .collect();
+        var.set(&Tensor::from_vec(w, var.shape(), &CPU).unwrap())
+            .unwrap();
+    }
+    drop(data);
     (vars, v)
 }
 
@@ -177,8 +205,8 @@ fn tiny_v() -> (VarMap, ViewpointNet) {
 fn gradient_penalty_value_matches_finite_difference_input_gradients() {
     let (_vars, v) = tiny_v();
     let r = 32;
-    let real = Tensor::randn(0f64, 1., (2, 3, r, r), &CPU).unwrap();
-    let fake = Tensor::randn(0f64, 1., (2, 3, r, r), &CPU).unwrap();
+    let real = seeded((2, 3, r, r), 1);
+    let fake = seeded((2, 3, r, r), 2);
     let eps = Tensor::new(&[0.3f64, 0.8], &CPU).unwrap();
     let gp = scalar(&losses::gradient_penalty(&v, &real, &fake, &eps).unwrap());
     // Independent route: rebuild grad_x c with a separate backward and check it against a
@@ -199,8 +227,8 @@ fn gradient_penalty_value_matches_finite_difference_input_gradients() {
         .get(xv.as_tensor())
         .unwrap()
         .clone();
-    let u = Tensor::randn(0f64, 1., x_hat.shape(), &CPU).unwrap();
-    let h = 1e-5;
+    let u = seeded(x_hat.dims4().unwrap(), 99);
+    let h = 1e-6;
     let total = |x: &Tensor| scalar(&v.forward(x).unwrap().score.sum_all().unwrap());
     let fd = (total(&(&x_hat + (&u * h).unwrap()).unwrap())
         - total(&(&x_hat - (&u * h).unwrap()).unwrap()))
@@ -234,8 +262,8 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     // grad_x c); compare it with central differences of the penalty itself.
     let (vars, v) = tiny_v();
     let r = 32;
-    let real = Tensor::randn(0f64, 1., (2, 3, r, r), &CPU).unwrap();
-    let fake = Tensor::randn(0f64, 1., (2, 3, r, r), &CPU).unwrap();
+    let real = seeded((2, 3, r, r), 3);
+    let fake = seeded((2, 3, r, r), 4);
     let eps = Tensor::new(&[0.25f64, 0.6], &CPU).unwrap();
     let gp = || losses::gradient_penalty(&v, &real, &fake, &eps).unwrap();
     let grads = gp().backward().unwrap();
