@@ -82,6 +82,12 @@ pub fn decode_image(bytes: &[u8], path: &Path) -> std::result::Result<DynamicIma
         let (kind, detail) = classify_error(e);
         fail(kind, format!("{format:?}: {detail}"))
     };
+    if format == ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        return Err(fail(
+            ImageErrorKind::Corrupt,
+            "Jpeg: the file ends before its end-of-image marker (truncated)".into(),
+        ));
+    }
     let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
     let mut limits = limits();
     reader.limits(limits.clone());
@@ -93,6 +99,47 @@ pub fn decode_image(bytes: &[u8], path: &Path) -> std::result::Result<DynamicIma
     let mut image = DynamicImage::from_decoder(decoder).map_err(classify)?;
     image.apply_orientation(orientation);
     Ok(image)
+}
+
+/// A marker at `i` ends a scan's entropy-coded data: `FF` then anything but the stuffing byte
+/// `00`, a restart marker `D0`-`D7`, or another fill byte `FF`.
+fn ends_entropy_data(bytes: &[u8], i: usize) -> bool {
+    bytes[i] == 0xFF && !matches!(bytes[i + 1], 0x00 | 0xD0..=0xD7 | 0xFF)
+}
+
+/// Whether a JPEG's marker segments run to an end-of-image marker (EOI, `FF D9`).
+///
+/// Segments are skipped by their length (so an EXIF thumbnail's own EOI does not count), and the
+/// entropy-coded data after each start-of-scan is searched for the next marker (`FF` followed
+/// by anything but the stuffing byte `00` or a restart marker `D0`-`D7`). Data after the EOI
+/// (e.g. the video of a "motion photo") is ignored.
+pub fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let mut i = 2; // after SOI
+    loop {
+        // the next marker, skipping anything before it and any fill bytes `FF FF ...`
+        while i + 1 < bytes.len() && !(bytes[i] == 0xFF && bytes[i + 1] != 0xFF) {
+            i += 1;
+        }
+        let Some(&marker) = bytes.get(i + 1) else {
+            return false;
+        };
+        match marker {
+            0xD9 => return true,
+            // markers without a segment
+            0x00 | 0x01 | 0xD0..=0xD8 => i += 2,
+            _ => {
+                let Some(length) = bytes.get(i + 2..i + 4) else {
+                    return false;
+                };
+                i += 2 + usize::from(u16::from_be_bytes([length[0], length[1]]));
+                if marker == 0xDA {
+                    while i + 1 < bytes.len() && !ends_entropy_data(bytes, i) {
+                        i += 1;
+                    }
+                }
+            }
+        }
+    }
 }
 
 fn classify_error(e: ImageError) -> (ImageErrorKind, String) {
@@ -189,6 +236,50 @@ pub fn to_tensor(images: &[RgbImage], device: &Device) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
+    use image::RgbImage;
+
+    #[test]
+    fn a_truncated_jpeg_is_refused_not_filled_with_gray() {
+        let image = image::DynamicImage::ImageRgb8(RgbImage::from_fn(32, 32, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 8) as u8, 90])
+        }));
+        let mut jpeg = std::io::Cursor::new(Vec::new());
+        image.write_to(&mut jpeg, image::ImageFormat::Jpeg).unwrap();
+        let jpeg = jpeg.into_inner();
+        let path = std::path::Path::new("cut.jpg");
+        assert!(super::decode_image(&jpeg, path).is_ok());
+        let err = super::decode_image(&jpeg[..jpeg.len() * 2 / 3], path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("cut.jpg") && err.contains("truncated"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn jpeg_completeness_follows_the_markers() {
+        let image = image::DynamicImage::ImageRgb8(RgbImage::from_fn(24, 16, |x, y| {
+            image::Rgb([(x * 10) as u8, (y * 15) as u8, (x * y) as u8])
+        }));
+        let mut jpeg = std::io::Cursor::new(Vec::new());
+        image.write_to(&mut jpeg, image::ImageFormat::Jpeg).unwrap();
+        let jpeg = jpeg.into_inner();
+        assert!(super::jpeg_is_complete(&jpeg));
+        // trailing data after EOI (a motion photo's video) is fine
+        let mut trailer = jpeg.clone();
+        trailer.extend_from_slice(b"ftypmp42 and more bytes \xFF\x00");
+        assert!(super::jpeg_is_complete(&trailer));
+        for cut in [4, jpeg.len() / 3, jpeg.len() / 2, jpeg.len() - 1] {
+            assert!(!super::jpeg_is_complete(&jpeg[..cut]), "cut at {cut}");
+        }
+        // an EOI inside a segment (an EXIF thumbnail) is not the image's end
+        let mut app1 = jpeg[..2].to_vec();
+        app1.extend_from_slice(&[0xFF, 0xE1, 0, 6, 0xFF, 0xD9, 0xFF, 0xD9]);
+        app1.extend_from_slice(&jpeg[2..jpeg.len() / 2]);
+        assert!(!super::jpeg_is_complete(&app1));
+    }
+
     use super::*;
     use image::{
         GrayAlphaImage, GrayImage, ImageBuffer, Luma, LumaA, Rgb, Rgb32FImage, Rgba, RgbaImage,

@@ -9,8 +9,7 @@
 //! * [`Loader`] decodes batches on a background thread, a few steps ahead of the trainer, with
 //!   the files of each batch decoded in parallel. Decoding and preprocessing are ssv-infer's
 //!   ([`ssv_infer::preprocess`]), so training sees exactly the crop, alpha handling and resize
-//!   that inference applies; in addition a JPEG must reach its end-of-image marker, because the
-//!   JPEG decoder fills a truncated file with gray rather than failing.
+//!   that inference applies, including its refusal of truncated JPEGs.
 //!
 //! **Determinism.** The batch of step `k` depends only on the seed and `k` (and on which files
 //! fail to decode, which is a property of the files): sample `s = k * batch_size + i` is
@@ -29,7 +28,7 @@ use image::{ImageReader, RgbImage};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use ssv_infer::preprocess::{decode_image, prepare, MAX_FILE_BYTES};
+use ssv_infer::preprocess::{load_image, prepare};
 
 /// Extensions (any case) of the files a dataset folder contributes. Narrower than ssv-infer's
 /// list: GIF (possibly animated) and TIFF (often multi-page or scientific) are rarely training
@@ -206,76 +205,20 @@ impl ImageFolder {
         })
     }
 
-    /// Decodes with ssv-infer's bounded decoder, after a completeness check for JPEGs: the JPEG
+    /// Decodes with ssv-infer's bounded decoder, which also refuses truncated JPEGs (the JPEG
     /// decoder fills a truncated file's missing rows with gray instead of failing, and a
-    /// half-gray face is a bad training image that no loss would flag.
+    /// half-gray face is a bad training image that no loss would flag).
     fn load(&self, index: usize) -> Result<RgbImage, DataError> {
         let path = &self.paths[index];
         let fail = |detail: String| DataError::Image {
             path: path.clone(),
             detail,
         };
-        let len = std::fs::metadata(path)
-            .map_err(|e| fail(format!("cannot read: {e}")))?
-            .len();
-        if len > MAX_FILE_BYTES {
-            return Err(fail(format!(
-                "image too large: the file has {len} bytes, over the {MAX_FILE_BYTES} byte limit"
-            )));
-        }
-        let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
-        if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) && !jpeg_is_complete(&bytes) {
-            return Err(fail(
-                "corrupt or truncated image: Jpeg: the file ends before its end-of-image marker"
-                    .into(),
-            ));
-        }
-        let image = decode_image(&bytes, path).map_err(|e| match e {
+        let image = load_image(path).map_err(|e| match e {
             ssv_infer::InferError::Image { kind, detail, .. } => fail(format!("{kind}: {detail}")),
             other => fail(other.to_string()),
         })?;
         prepare(&image, self.resolution).map_err(|e| fail(e.to_string()))
-    }
-}
-
-/// A marker at `i` ends a scan's entropy-coded data: `FF` then anything but the stuffing byte
-/// `00`, a restart marker `D0`-`D7`, or another fill byte `FF`.
-fn ends_entropy_data(bytes: &[u8], i: usize) -> bool {
-    bytes[i] == 0xFF && !matches!(bytes[i + 1], 0x00 | 0xD0..=0xD7 | 0xFF)
-}
-
-/// Whether a JPEG's marker segments run to an end-of-image marker (EOI, `FF D9`).
-///
-/// Segments are skipped by their length (so an EXIF thumbnail's own EOI does not count), and the
-/// entropy-coded data after each start-of-scan is searched for the next marker (`FF` followed
-/// by anything but the stuffing byte `00` or a restart marker `D0`-`D7`). Data after the EOI
-/// (e.g. the video of a "motion photo") is ignored.
-fn jpeg_is_complete(bytes: &[u8]) -> bool {
-    let mut i = 2; // after SOI
-    loop {
-        // the next marker, skipping anything before it and any fill bytes `FF FF ...`
-        while i + 1 < bytes.len() && !(bytes[i] == 0xFF && bytes[i + 1] != 0xFF) {
-            i += 1;
-        }
-        let Some(&marker) = bytes.get(i + 1) else {
-            return false;
-        };
-        match marker {
-            0xD9 => return true,
-            // markers without a segment
-            0x00 | 0x01 | 0xD0..=0xD8 => i += 2,
-            _ => {
-                let Some(length) = bytes.get(i + 2..i + 4) else {
-                    return false;
-                };
-                i += 2 + usize::from(u16::from_be_bytes([length[0], length[1]]));
-                if marker == 0xDA {
-                    while i + 1 < bytes.len() && !ends_entropy_data(bytes, i) {
-                        i += 1;
-                    }
-                }
-            }
-        }
     }
 }
 
@@ -521,29 +464,6 @@ mod tests {
         assert_ne!(epoch_permutation(3, 0, 50), epoch_permutation(3, 1, 50));
         assert_ne!(epoch_permutation(3, 0, 50), epoch_permutation(4, 0, 50));
         assert!(epoch_permutation(0, 0, 0).is_empty());
-    }
-
-    #[test]
-    fn jpeg_completeness_follows_the_markers() {
-        let image = image::DynamicImage::ImageRgb8(RgbImage::from_fn(24, 16, |x, y| {
-            image::Rgb([(x * 10) as u8, (y * 15) as u8, (x * y) as u8])
-        }));
-        let mut jpeg = std::io::Cursor::new(Vec::new());
-        image.write_to(&mut jpeg, image::ImageFormat::Jpeg).unwrap();
-        let jpeg = jpeg.into_inner();
-        assert!(jpeg_is_complete(&jpeg));
-        // trailing data after EOI (a motion photo's video) is fine
-        let mut trailer = jpeg.clone();
-        trailer.extend_from_slice(b"ftypmp42 and more bytes \xFF\x00");
-        assert!(jpeg_is_complete(&trailer));
-        for cut in [4, jpeg.len() / 3, jpeg.len() / 2, jpeg.len() - 1] {
-            assert!(!jpeg_is_complete(&jpeg[..cut]), "cut at {cut}");
-        }
-        // an EOI inside a segment (an EXIF thumbnail) is not the image's end
-        let mut app1 = jpeg[..2].to_vec();
-        app1.extend_from_slice(&[0xFF, 0xE1, 0, 6, 0xFF, 0xD9, 0xFF, 0xD9]);
-        app1.extend_from_slice(&jpeg[2..jpeg.len() / 2]);
-        assert!(!jpeg_is_complete(&app1));
     }
 
     #[test]
