@@ -119,8 +119,15 @@ fn preset(name: &str) -> Result<ModelConfig> {
 
 fn main() -> ExitCode {
     ssv_infer::allocator::keep_freed_memory();
-    // Read by candle once per thread at its first backward, so it must be set before any
-    // thread starts: without it the gradient penalty's double backward is silently wrong.
+    // Read by candle once per thread at its first backward. This thread latches it unset first,
+    // so its parameter-gradient backward passes keep no graph of themselves (peak memory of
+    // `bench --preset small`: 10.9 -> 3.0 GB); the gradient penalty's inner backward runs on a
+    // thread of its own that reads it set: without that it would be silently wrong.
+    std::env::remove_var("CANDLE_GRAD_DO_NOT_DETACH");
+    if let Err(e) = ssv_train::losses::detach_backward_on_this_thread() {
+        eprintln!("error: {e:#}");
+        return ExitCode::FAILURE;
+    }
     std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
     match run(Cli::parse()) {
         Ok(code) => code,

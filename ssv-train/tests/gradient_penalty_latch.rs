@@ -1,0 +1,72 @@
+//! The gradient penalty's weight gradients when the calling thread's backward passes detach (as
+//! in the `ssv-train` binary) against an all-differentiable run. One test in its own binary: it
+//! changes the process environment, which no other test thread may read meanwhile.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use ssv_core::{ModelConfig, ViewpointNet};
+use ssv_train::losses;
+
+const CPU: Device = Device::Cpu;
+
+/// Every weight gradient of the penalty, and whether the gradients can be differentiated again.
+fn penalty_gradients(vars: &VarMap, v: &ViewpointNet) -> (BTreeMap<String, Vec<f64>>, bool) {
+    let real = Tensor::ones((2, 3, 32, 32), DType::F64, &CPU).unwrap();
+    let fake = (Tensor::arange(0f64, (2 * 3 * 32 * 32) as f64, &CPU).unwrap() * 1e-4)
+        .unwrap()
+        .sin()
+        .unwrap()
+        .reshape((2, 3, 32, 32))
+        .unwrap();
+    let eps = Tensor::new(&[0.25f64, 0.6], &CPU).unwrap();
+    let grads = losses::gradient_penalty(v, &real, &fake, &eps)
+        .unwrap()
+        .backward()
+        .unwrap();
+    let data = vars.data().lock().unwrap();
+    let mut out = BTreeMap::new();
+    let mut differentiable = false;
+    for (name, var) in data.iter() {
+        if let Some(g) = grads.get(var.as_tensor()) {
+            let again = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            differentiable |= again.get(var.as_tensor()).is_some();
+            out.insert(name.clone(), g.flatten_all().unwrap().to_vec1().unwrap());
+        }
+    }
+    (out, differentiable)
+}
+
+#[test]
+fn penalty_gradients_do_not_depend_on_whether_the_callers_backward_detaches() {
+    std::env::remove_var("CANDLE_GRAD_DO_NOT_DETACH");
+    losses::detach_backward_on_this_thread().unwrap();
+    std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+
+    let vars = VarMap::new();
+    let v = ViewpointNet::new(
+        &ModelConfig::tiny().v,
+        VarBuilder::from_varmap(&vars, DType::F64, &CPU),
+    )
+    .unwrap();
+    let (detached, d_differentiable) = penalty_gradients(&vars, &v);
+    // A fresh thread reads the variable set: every backward there keeps its graph.
+    let (reference, r_differentiable) =
+        std::thread::scope(|s| s.spawn(|| penalty_gradients(&vars, &v)).join().unwrap());
+    assert!(!d_differentiable, "this thread's backward did not detach");
+    assert!(r_differentiable, "the reference thread's backward detached");
+    assert_eq!(
+        detached.keys().collect::<Vec<_>>(),
+        reference.keys().collect::<Vec<_>>()
+    );
+    assert!(detached.contains_key("stem.weight") && detached.contains_key("score.weight"));
+    for (name, d) in &detached {
+        for (a, b) in d.iter().zip(&reference[name]) {
+            assert!(
+                (a - b).abs() <= 1e-12 * (1.0 + b.abs()),
+                "{name}: {a} vs {b}"
+            );
+        }
+    }
+}
