@@ -67,21 +67,25 @@ impl Run {
         Ok(found)
     }
 
-    /// The newest checkpoint that loads as a training checkpoint; unreadable ones are
-    /// reported on stderr and passed over (a crash cannot leave one, but a disk can).
+    /// The newest checkpoint that loads as a training checkpoint. Newer ones that do not (a
+    /// crash cannot leave one, but a disk or a hand can) are reported on stderr and renamed to
+    /// `ckpt-STEP.safetensors.invalid`, so they are kept for inspection but neither shadow the
+    /// run's real checkpoints nor count toward the ones kept.
     pub fn latest_valid(&self, device: &Device) -> Result<Option<(Checkpoint, PathBuf)>> {
         for (_, path) in self.checkpoints()?.into_iter().rev() {
-            match Checkpoint::load(&path, device) {
+            let reason = match Checkpoint::load(&path, device) {
                 Ok(ckpt) if ckpt.extra_metadata.contains_key(keys::STATE) => {
                     return Ok(Some((ckpt, path)))
                 }
-                Ok(_) => eprintln!(
-                    "warning: {}: no training state ({}); skipped",
-                    path.display(),
-                    keys::STATE
-                ),
-                Err(e) => eprintln!("warning: {e}; skipped"),
-            }
+                Ok(_) => format!("{}: no training state ({})", path.display(), keys::STATE),
+                Err(e) => e.to_string(),
+            };
+            let aside = path.with_extension("safetensors.invalid");
+            fs::rename(&path, &aside).map_err(io(&path))?;
+            eprintln!(
+                "warning: {reason}; passed over and renamed to {}",
+                aside.display()
+            );
         }
         Ok(None)
     }
@@ -223,8 +227,10 @@ mod tests {
             .map(|(s, _)| s)
             .collect();
         assert_eq!(steps, [3, 20, 100]);
-        // All three are corrupt: none is valid.
+        // All three are corrupt: none is valid, and all are set aside.
         assert!(run.latest_valid(&Device::Cpu).unwrap().is_none());
+        assert!(run.checkpoints().unwrap().is_empty());
+        assert!(run.path("ckpt-20.safetensors.invalid").is_file());
     }
 
     #[test]

@@ -165,6 +165,9 @@ fn train_resume_and_infer() {
         stderr(&past_corrupt)
     );
     assert_eq!(losses(&b).len(), 7);
+    assert!(
+        b.join("ckpt-9.safetensors.invalid").is_file() && !b.join("ckpt-9.safetensors").exists()
+    );
 
     // --resume on a folder without checkpoints starts afresh.
     let c = tmp.path().join("c");
