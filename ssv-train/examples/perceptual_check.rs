@@ -16,11 +16,12 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Result;
-use candle_core::{Device, Tensor, D};
+use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ssv_train::config::PerceptualConfig;
 use ssv_train::data::{ImageFolder, Loader};
+use ssv_train::losses;
 use ssv_train::perceptual::{self, Perceptual};
 
 const RES: usize = 64;
@@ -70,12 +71,9 @@ fn shift(images: &Tensor, s: usize) -> Result<Tensor> {
     Ok(Tensor::cat(&[&edge, &images.narrow(3, 0, w - s)?], 3)?)
 }
 
-fn distance(phi: &dyn Perceptual, a: &Tensor, b: &Tensor) -> Result<f64> {
-    let fa = phi.features(a)?.flatten_from(1)?;
-    let fb = phi.features(b)?.flatten_from(1)?;
-    let cos = ((&fa * &fb)?.sum(D::Minus1)?
-        / (fa.sqr()?.sum(D::Minus1)?.sqrt()? * fb.sqr()?.sum(D::Minus1)?.sqrt()?)?)?;
-    Ok(cos.affine(-1.0, 1.0)?.mean_all()?.to_scalar::<f32>()? as f64)
+/// `L_imc` itself: `mean(1 - cos(Phi(a), Phi(b)))`.
+fn imc(phi: &dyn Perceptual, a: &Tensor, b: &Tensor) -> Result<f64> {
+    Ok(losses::l_imc(phi, a, b)?.to_scalar::<f32>()? as f64)
 }
 
 fn main() -> Result<()> {
@@ -133,7 +131,7 @@ fn main() -> Result<()> {
         let t0 = std::time::Instant::now();
         let d: Vec<f64> = SHIFTS
             .iter()
-            .map(|&s| distance(phi.as_ref(), &images, &shift(&images, s)?))
+            .map(|&s| imc(phi.as_ref(), &images, &shift(&images, s)?))
             .collect::<Result<_>>()?;
         let ms =
             t0.elapsed().as_secs_f64() * 1e3 / (2.0 * SHIFTS.len() as f64 * images.dim(0)? as f64);
@@ -142,11 +140,11 @@ fn main() -> Result<()> {
         for x in &d {
             print!("{:>7.3}", x / top);
         }
-        let noise = distance(phi.as_ref(), &images, &noisy)?;
+        let noise = imc(phi.as_ref(), &images, &noisy)?;
         println!(
             "{:>8.3} {:>8.3} {:>8.3} {:>8.2} {:>8.3}   (largest-shift distance {top:.4})",
-            distance(phi.as_ref(), &images, &recoloured)? / top,
-            distance(phi.as_ref(), &images, &blurred)? / top,
+            imc(phi.as_ref(), &images, &recoloured)? / top,
+            imc(phi.as_ref(), &images, &blurred)? / top,
             noise / top,
             d[3] / noise,
             ms

@@ -120,8 +120,13 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
             if let Some(b) = options.overrides.batch_size {
                 config.batch_size = b;
             }
-            eprintln!("resuming {} at step {}", path.display(), saved_step(ckpt));
-            Trainer::resume(ckpt, config, device)?
+            let trainer = Trainer::resume(ckpt, config, device)?;
+            eprintln!(
+                "resuming {} at step {}",
+                path.display(),
+                trainer.step_count()
+            );
+            trainer
         }
         None => {
             let mut trainer = Trainer::new(
@@ -225,13 +230,6 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
 
 fn saved_config(ckpt: &Checkpoint) -> Option<TrainConfig> {
     serde_json::from_str(ckpt.extra_metadata.get(keys::CONFIG)?).ok()
-}
-
-fn saved_step(ckpt: &Checkpoint) -> u64 {
-    ckpt.extra_metadata
-        .get(keys::STATE)
-        .and_then(|s| serde_json::from_str::<crate::TrainState>(s).ok())
-        .map_or(0, |s| s.step)
 }
 
 fn progress_bar(options: &TrainOptions, first: u64, total: u64) -> ProgressBar {

@@ -44,6 +44,20 @@ pub struct TrainState {
     pub adam_s_steps: u64,
 }
 
+impl TrainState {
+    /// The training state a checkpoint's metadata holds (`None`: a weights-only checkpoint).
+    pub fn of(checkpoint: &Checkpoint) -> Result<Option<Self>> {
+        checkpoint
+            .extra_metadata
+            .get(keys::STATE)
+            .map(|s| {
+                serde_json::from_str(s)
+                    .map_err(|e| TrainError::Config(format!("{}: {e}", keys::STATE)))
+            })
+            .transpose()
+    }
+}
+
 /// Every loss term of one step (unweighted, by name) and the two weighted totals.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepLosses {
@@ -114,7 +128,9 @@ pub struct Trainer {
     pub(crate) s_config: SConfig,
     config: TrainConfig,
     device: Device,
-    pub(crate) state: TrainState,
+    /// Steps completed.
+    step: u64,
+    seed: u64,
     pub(crate) v_vars: VarMap,
     pub(crate) s_vars: VarMap,
     ema_vars: VarMap,
@@ -173,12 +189,8 @@ impl Trainer {
             s_config,
             config,
             device: device.clone(),
-            state: TrainState {
-                step: 0,
-                seed,
-                adam_v_steps: 0,
-                adam_s_steps: 0,
-            },
+            step: 0,
+            seed,
             v_vars,
             s_vars,
             ema_vars,
@@ -197,11 +209,12 @@ impl Trainer {
     /// average, optimiser moments, step and seed. `config` may differ from the saved one (e.g.
     /// a new learning rate); the networks' sizes come from the checkpoint.
     pub fn resume(checkpoint: &Checkpoint, config: TrainConfig, device: &Device) -> Result<Self> {
-        let state: TrainState = checkpoint
-            .extra_metadata
-            .get(keys::STATE)
-            .ok_or_else(|| TrainError::Config(format!("checkpoint has no {} metadata: not a training checkpoint (use --init to start from its weights)", keys::STATE)))
-            .and_then(|s| serde_json::from_str(s).map_err(|e| TrainError::Config(format!("{}: {e}", keys::STATE))))?;
+        let state = TrainState::of(checkpoint)?.ok_or_else(|| {
+            TrainError::Config(format!(
+                "checkpoint has no {} metadata: not a training checkpoint (use --init to start from its weights)",
+                keys::STATE
+            ))
+        })?;
         let mut trainer = Self::new(checkpoint.config.clone(), config, state.seed, device)?;
         trainer.load_weights(checkpoint, true)?;
         trainer
@@ -210,7 +223,7 @@ impl Trainer {
         trainer
             .opt_s
             .load_state(ADAM_S, &checkpoint.tensors, state.adam_s_steps)?;
-        trainer.state = state;
+        trainer.step = state.step;
         Ok(trainer)
     }
 
@@ -270,11 +283,16 @@ impl Trainer {
     }
 
     pub fn state(&self) -> TrainState {
-        self.state
+        TrainState {
+            step: self.step,
+            seed: self.seed,
+            adam_v_steps: self.opt_v.steps(),
+            adam_s_steps: self.opt_s.steps(),
+        }
     }
 
     pub fn step_count(&self) -> u64 {
-        self.state.step
+        self.step
     }
 
     pub fn config(&self) -> &TrainConfig {
@@ -305,11 +323,11 @@ impl Trainer {
     /// One iteration: a V step on `real` (B, 3, R, R) and its mirror image `mirrored`, then
     /// an S step. A non-finite loss stops before any weight changes.
     pub fn step(&mut self, real: &Tensor, mirrored: &Tensor) -> Result<StepLosses> {
-        let step = self.state.step;
+        let step = self.step;
         let (loss_v, mut terms) = self.v_step(real, mirrored)?;
         let (loss_s, s_terms) = self.s_step(real.dim(0)?)?;
         terms.extend(s_terms);
-        self.state.step += 1;
+        self.step += 1;
         Ok(StepLosses {
             step,
             loss_v,
@@ -326,7 +344,7 @@ impl Trainer {
     ) -> Result<(f64, BTreeMap<String, f64>)> {
         let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
         let b = real.dim(0)?;
-        let mut rng = sampling::rng(self.state.seed, self.state.step, Purpose::VStep);
+        let mut rng = sampling::rng(self.seed, self.step, Purpose::VStep);
         let synth = Synthetic::draw(
             &mut rng,
             b,
@@ -335,7 +353,7 @@ impl Trainer {
             &self.device,
         )?;
         let eps = sampling::uniform(&mut rng, b, &self.device)?;
-        let mut totals = Totals::new(self.state.step);
+        let mut totals = Totals::new(self.step);
         let out_real = self.v.forward(real)?;
         if on.dis || on.sv {
             let fake = self
@@ -375,7 +393,6 @@ impl Trainer {
         let (loss, grads, mut terms) = totals.finish("loss_v")?;
         if let Some(grads) = grads {
             self.opt_v.step(&grads)?;
-            self.state.adam_v_steps = self.opt_v.steps();
         }
         if let (Some(wass), Some(drift)) =
             (terms.get("L_dis.wasserstein"), terms.get("L_dis.drift"))
@@ -395,13 +412,13 @@ impl Trainer {
     pub fn s_step(&mut self, batch_size: usize) -> Result<(f64, BTreeMap<String, f64>)> {
         let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
         let group = batch_size.div_ceil(3).max(1);
-        let mut rng = sampling::rng(self.state.seed, self.state.step, Purpose::SStep);
+        let mut rng = sampling::rng(self.seed, self.step, Purpose::SStep);
         let style_dim = self.s_config.style_dim();
         let synth = match on.sv_pair {
             true => sampling::pair_batch(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
             false => Synthetic::draw(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
         };
-        let mut totals = Totals::new(self.state.step);
+        let mut totals = Totals::new(self.step);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
         if on.adv || on.sv_pair {
             let out = self.v_frozen.forward(&images)?;
@@ -427,7 +444,6 @@ impl Trainer {
         let (loss, grads, terms) = totals.finish("loss_s")?;
         if let Some(grads) = grads {
             self.opt_s.step(&grads)?;
-            self.state.adam_s_steps = self.opt_s.steps();
             self.update_ema()?;
         }
         Ok((loss, terms))
@@ -461,7 +477,7 @@ impl Trainer {
         let json = |e: serde_json::Error| TrainError::Config(e.to_string());
         ckpt.extra_metadata.insert(
             keys::STATE.into(),
-            serde_json::to_string(&self.state).map_err(json)?,
+            serde_json::to_string(&self.state()).map_err(json)?,
         );
         ckpt.extra_metadata.insert(
             keys::CONFIG.into(),
