@@ -133,7 +133,7 @@ pub struct ModelConfig {
 }
 
 /// The named presets.
-pub const PRESETS: [&str; 5] = ["paper", "paper-car", "official", "small", "tiny"];
+pub const PRESETS: [&str; 6] = ["paper", "paper-car", "official", "small", "mini", "tiny"];
 
 impl ModelConfig {
     /// Looks a preset up by name.
@@ -151,6 +151,7 @@ impl ModelConfig {
                 cfg
             }
             "small" => Self::small(),
+            "mini" => Self::mini(),
             "tiny" => Self::tiny(),
             _ => return None,
         })
@@ -204,6 +205,32 @@ impl ModelConfig {
                 post_rotation: vec![32, 32, 16, 16],
                 projection_channels: 256,
                 blocks2d: vec![128, 64, 32],
+            }),
+        }
+    }
+
+    /// CPU training preset of the reproduction (`scripts/reproduce.sh`): 32 px and narrow, so
+    /// that an SSV iteration takes a fraction of a second on 2 cores and a 25-minute run does
+    /// thousands of steps.
+    pub fn mini() -> Self {
+        Self {
+            preset: "mini".into(),
+            v: VConfig {
+                resolution: 32,
+                stem_channels: 16,
+                block_channels: vec![32, 64, 128],
+                final_channels: 128,
+                head_channels: 64,
+                style_dim: 32,
+                skip_first_block: false,
+            },
+            s: Some(SConfig {
+                style_half: 16,
+                mapping_layers: 4,
+                blocks3d: vec![64, 32],
+                post_rotation: vec![32, 16],
+                projection_channels: 128,
+                blocks2d: vec![64, 32, 16],
             }),
         }
     }

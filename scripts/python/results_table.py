@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""Writes docs/results.md from the outputs of scripts/reproduce.sh (standard library only)."""
+
+import argparse
+import json
+import pathlib
+
+ROWS = [
+    ("baseline", "Frozen untrained V features + linear regression (100 images)"),
+    ("no-imc-sym", "SSV without L_imc and L_sym"),
+    ("no-imc", "SSV without L_imc"),
+    ("full", "SSV-Full"),
+    ("supervised", "Supervised V (upper bound)"),
+]
+
+
+def steps_of(run: pathlib.Path) -> int:
+    metrics = run / "metrics.jsonl"
+    if not metrics.exists():
+        return 0
+    return sum(1 for line in metrics.read_text().splitlines() if line.strip())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--work", required=True, type=pathlib.Path)
+    parser.add_argument("--minutes", required=True)
+    parser.add_argument("--preset", required=True)
+    parser.add_argument("--category", required=True)
+    args = parser.parse_args()
+    work = args.work
+
+    out = []
+    out.append(f"# Reproduction: the paper's Table 1 on synthetic {args.category}s\n")
+    out.append(
+        "Written by `scripts/reproduce.sh` (numbers are measured, not edited). Every method "
+        f"uses the `{args.preset}` preset's V; each trained method had {args.minutes} minutes "
+        "of wall time on this machine. Calibration: the per-angle linear map of SPEC section 6, "
+        "fitted on 100 randomly chosen test images; the scores are over the other test images.\n"
+    )
+    out.append("| Method | Azimuth | Elevation | Tilt | MAE | median geodesic | Acc@pi/6 | n | steps |")
+    out.append("|---|---|---|---|---|---|---|---|---|")
+    for key, label in ROWS:
+        path = work / "eval" / f"{key}.json"
+        if not path.exists():
+            out.append(f"| {label} | - | - | - | - | - | - | - | - |")
+            continue
+        r = json.loads(path.read_text())
+        m = r["mae_deg"]
+        steps = steps_of(work / "runs" / key) if key != "baseline" else "-"
+        out.append(
+            f"| {label} | {m['azimuth']:.1f} | {m['elevation']:.1f} | {m['tilt']:.1f} "
+            f"| **{m['mean']:.1f}** | {r['median_geodesic_deg']:.1f} | {r['acc_pi_6']:.3f} "
+            f"| {r['n']} | {steps} |"
+        )
+    out.append("\nErrors in degrees (MAE per angle and their mean).\n")
+
+    out.append("## SSV-Full run\n")
+    out.append("Samples of the moving-average S at the end of the run, and sweeps of one angle at a fixed style:\n")
+    out.append("![samples](results/samples.png)\n")
+    out.append("![azimuth](results/sweep-azimuth.gif) ![elevation](results/sweep-elevation.gif) "
+               "![tilt](results/sweep-tilt.gif)\n")
+    out.append("![losses](results/loss.png)\n")
+
+    out.append("## Commands and wall times\n")
+    out.append("| command | wall s |")
+    out.append("|---|---|")
+    log = work / "commands.log"
+    if log.exists():
+        for line in log.read_text().splitlines():
+            cmd, _, secs = line.rpartition("\t")
+            out.append(f"| `{cmd}` | {secs} |")
+    print("\n".join(out))
+
+
+if __name__ == "__main__":
+    main()

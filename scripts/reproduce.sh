@@ -1,0 +1,112 @@
+#!/usr/bin/env bash
+# The paper's Table 1 on our own data (synthetic heads): SSV-Full, its two ablations, a supervised
+# upper bound and a frozen-feature baseline, all with the same network and wall-time budget,
+# calibrated on 100 labeled test images and scored on the other 900 (SPEC section 6).
+#
+#   scripts/reproduce.sh [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K]
+#
+# Writes docs/results.md (the table, the commands, the wall times) and docs/results/ (the
+# SSV-Full run's sample grid, viewpoint sweeps and loss curves). About 2 hours on a 2-core CPU
+# with the defaults; the work folder keeps every run for inspection.
+set -euo pipefail
+
+minutes=25
+preset=mini
+work=target/reproduce
+train_n=20000
+test_n=1000
+seed=0
+category=head
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --minutes) minutes=$2; shift 2 ;;
+        --preset) preset=$2; shift 2 ;;
+        --work) work=$2; shift 2 ;;
+        --train-n) train_n=$2; shift 2 ;;
+        --seed) seed=$2; shift 2 ;;
+        -h|--help) sed -n 2,11p "$0"; exit 0 ;;
+        *) echo "unknown argument: $1" >&2; exit 2 ;;
+    esac
+done
+
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+cargo build --release -p ssv-train -p ssv-infer
+bin=target/release
+mkdir -p "$work"
+log=$work/commands.log
+: > "$log"
+
+# Runs a command, echoing it, and records it with its wall time in the log.
+run() {
+    echo "+ $*" >&2
+    local start=$SECONDS
+    "$@"
+    printf '%s\t%d\n' "$*" $((SECONDS - start)) >> "$log"
+}
+
+# 1. Data: an unlabeled training collection and a separate labeled test set.
+if [[ ! -f $work/train/labels.csv ]]; then
+    rm -rf "$work/train"
+    run "$bin/ssv-train" synth --category $category --n "$train_n" --size 64 --seed $((seed + 1)) --out "$work/train"
+fi
+if [[ ! -f $work/test/labels.csv ]]; then
+    rm -rf "$work/test"
+    run "$bin/ssv-train" synth --category $category --n "$test_n" --size 64 --seed $((seed + 2)) --out "$work/test"
+fi
+
+# S samples viewpoints from the collection's ranges (azimuth +-80, elevation +-40, tilt +-30
+# degrees), as the paper's released command does for faces with its own ranges.
+sampling='"sampling": {"azimuth": [-1.396, 1.396], "elevation": [-0.698, 0.698], "tilt": [-0.524, 0.524]}'
+mkdir -p "$work/configs"
+echo "{$sampling}" > "$work/configs/full.json"
+echo "{$sampling, \"losses\": {\"imc\": false}}" > "$work/configs/no-imc.json"
+echo "{$sampling, \"losses\": {\"imc\": false, \"sym\": false}}" > "$work/configs/no-imc-sym.json"
+
+# 2-4. Training runs with the same budget, then calibration on 100 test images and scoring on
+# the other 900.
+train_ssv() {
+    local name=$1
+    if [[ ! -f $work/runs/$name/v-latest.safetensors ]]; then
+        rm -rf "$work/runs/$name"
+        run "$bin/ssv-train" train --data "$work/train/images" --preset "$preset" \
+            --out "$work/runs/$name" --minutes "$minutes" --seed "$seed" \
+            --config "$work/configs/$name.json" --checkpoint-every 1000 --visuals-every 1000
+    fi
+}
+train_ssv full
+train_ssv no-imc
+train_ssv no-imc-sym
+if [[ ! -f $work/runs/supervised/v-latest.safetensors ]]; then
+    rm -rf "$work/runs/supervised"
+    run "$bin/ssv-train" supervise --labeled "$work/train" --preset "$preset" \
+        --out "$work/runs/supervised" --minutes "$minutes" --seed "$seed"
+fi
+
+mkdir -p "$work/eval"
+for name in full no-imc no-imc-sym supervised; do
+    run "$bin/ssv-train" calibrate --model "$work/runs/$name/v-latest.safetensors" \
+        --labeled "$work/test" --n 100 --seed "$seed" --method linear \
+        --out "$work/runs/$name/v-cal.safetensors"
+    "$bin/ssv-train" eval --model "$work/runs/$name/v-cal.safetensors" --labeled "$work/test" \
+        --json > "$work/eval/$name.json"
+    echo "eval $name: $(cat "$work/eval/$name.json")" >&2
+done
+
+# 5. Baseline: a linear regressor on frozen features of an untrained V, fitted on the same 100.
+"$bin/ssv-train" baseline --preset "$preset" --init-seed "$seed" --labeled "$work/test" \
+    --n 100 --seed "$seed" --json > "$work/eval/baseline.json"
+echo "baseline: $(cat "$work/eval/baseline.json")" >&2
+
+# 6. The report.
+mkdir -p docs/results
+full=$work/runs/full
+last_sample=$(ls "$full/samples"/*.png | sort -V | tail -1)
+cp "$last_sample" docs/results/samples.png
+for angle in azimuth elevation tilt; do
+    cp "$(ls "$full/sweeps"/*-$angle.gif | sort -V | tail -1)" "docs/results/sweep-$angle.gif"
+done
+cp "$full/loss.png" docs/results/loss.png
+python3 scripts/python/results_table.py --work "$work" --minutes "$minutes" --preset "$preset" \
+    --category "$category" > docs/results.md
+echo "wrote docs/results.md" >&2
