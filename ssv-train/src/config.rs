@@ -21,6 +21,10 @@ pub struct TrainConfig {
     /// Where synthetic viewpoints are drawn from, in radians.
     pub sampling: ViewpointRange,
     pub perceptual: PerceptualConfig,
+    /// Lazy regularisation (Karras et al., StyleGAN2, 2020): the gradient penalty on every
+    /// k-th V step only, weighted k times, so that its average pull is unchanged. 1, the
+    /// paper's way, computes it every step; the penalty is about a third of a CPU iteration.
+    pub gradient_penalty_every: u64,
 }
 
 impl Default for TrainConfig {
@@ -34,6 +38,7 @@ impl Default for TrainConfig {
             losses: EnabledLosses::default(),
             sampling: ViewpointRange::default(),
             perceptual: PerceptualConfig::default(),
+            gradient_penalty_every: 1,
         }
     }
 }
@@ -44,6 +49,9 @@ impl TrainConfig {
         if self.batch_size < 2 {
             // Minibatch stddev and the triple batch of L_sv,pair need company.
             return Err(format!("batch_size must be >= 2, got {}", self.batch_size));
+        }
+        if self.gradient_penalty_every == 0 {
+            return Err("gradient_penalty_every must be >= 1".into());
         }
         let a = &self.adam;
         if !(a.lr > 0.0 && a.lr.is_finite()) {

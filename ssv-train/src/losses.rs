@@ -31,26 +31,30 @@ pub struct DisTerms {
     pub wasserstein: Tensor,
     /// `mean(c_real^2)`: keeps the critic's values from drifting (the released code's term).
     pub drift: Tensor,
-    /// `mean((||grad_x c(x_hat)|| - 1)^2)`.
-    pub gradient_penalty: Tensor,
+    /// `mean((||grad_x c(x_hat)|| - 1)^2)`; `None` on a step that skips it (see
+    /// [`crate::config::TrainConfig::gradient_penalty_every`]).
+    pub gradient_penalty: Option<Tensor>,
 }
 
 /// `L_dis`: V as the WGAN critic of real images against S's images.
 ///
 /// `fake` must not need gradients (S is frozen in the V step); `eps` (B,) in [0, 1] places the
-/// penalty's interpolates `x_hat = eps * real + (1 - eps) * fake`.
+/// penalty's interpolates `x_hat = eps * real + (1 - eps) * fake`; without `eps` the penalty
+/// is skipped.
 pub fn l_dis(
     v: &ViewpointNet,
     c_real: &Tensor,
     c_fake: &Tensor,
     real: &Tensor,
     fake: &Tensor,
-    eps: &Tensor,
+    eps: Option<&Tensor>,
 ) -> Result<DisTerms> {
     Ok(DisTerms {
         wasserstein: (c_fake.mean_all()? - c_real.mean_all()?)?,
         drift: c_real.sqr()?.mean_all()?,
-        gradient_penalty: gradient_penalty(v, real, fake, eps)?,
+        gradient_penalty: eps
+            .map(|eps| gradient_penalty(v, real, fake, eps))
+            .transpose()?,
     })
 }
 

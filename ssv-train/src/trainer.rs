@@ -362,15 +362,18 @@ impl Trainer {
                 .detach();
             let out_fake = self.v.forward(&fake)?;
             if on.dis {
-                let d =
-                    losses::l_dis(&self.v, &out_real.score, &out_fake.score, real, &fake, &eps)?;
+                let every = cfg.gradient_penalty_every;
+                let eps = (self.step % every == 0).then_some(&eps);
+                let d = losses::l_dis(&self.v, &out_real.score, &out_fake.score, real, &fake, eps)?;
                 totals.add("L_dis.wasserstein", &d.wasserstein, 1.0)?;
                 totals.add("L_dis.drift", &d.drift, w.drift)?;
-                totals.add(
-                    "L_dis.gradient_penalty",
-                    &d.gradient_penalty,
-                    w.gradient_penalty,
-                )?;
+                if let Some(gp) = &d.gradient_penalty {
+                    totals.add(
+                        "L_dis.gradient_penalty",
+                        gp,
+                        w.gradient_penalty * every as f64,
+                    )?;
+                }
             }
             if on.sv {
                 let sv = losses::l_sv(&out_fake, &synth.styles, &synth.targets)?;

@@ -166,6 +166,21 @@ fn ablation_switches_remove_their_terms() {
     }
 }
 
+#[test]
+fn a_lazy_gradient_penalty_runs_on_every_kth_step_only() {
+    let mut cfg = config();
+    cfg.gradient_penalty_every = 3;
+    let mut t = Trainer::new(ModelConfig::tiny(), cfg, 1, &CPU).unwrap();
+    let has_penalty: Vec<bool> = run(&mut t, 0..4)
+        .iter()
+        .map(|l| l.terms.contains_key("L_dis.gradient_penalty"))
+        .collect();
+    assert_eq!(has_penalty, [true, false, false, true]);
+    let mut bad = config();
+    bad.gradient_penalty_every = 0;
+    assert!(Trainer::new(ModelConfig::tiny(), bad, 1, &CPU).is_err());
+}
+
 fn v_tensors(t: &Trainer) -> HashMap<String, Vec<f32>> {
     t.viewpoint_checkpoint()
         .tensors
