@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use ssv_core::CheckpointError;
 
+use crate::calibrate::FitError;
 use crate::data::DataError;
+use crate::labeled::LabelsError;
 use crate::perceptual::PerceptualError;
 use crate::visuals::VisualsError;
 
@@ -31,6 +33,10 @@ pub enum TrainError {
     Run { path: PathBuf, reason: String },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Labels(#[from] LabelsError),
+    #[error("calibration: {0}")]
+    Fit(#[from] FitError),
 }
 
 pub type Result<T, E = TrainError> = std::result::Result<T, E>;

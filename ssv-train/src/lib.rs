@@ -3,12 +3,22 @@
 //! V and S are trained in alternation from an unlabeled image folder: a V step with S frozen
 //! ([`losses`]: `L_dis`, `L_sv`, `L_imc`, `L_sym`) and an S step with V frozen (`L_adv`,
 //! `L_sv,pair`, `L_fc`), each with Adam, plus a moving average of S for sampling.
+//!
+//! With a few labeled images (paper Sec. 5, SPEC section 6): [`labeled`] reads a labeled folder,
+//! [`calibrate`] fits the map from V's frame to the labels' and stores it in the checkpoint,
+//! [`eval`] scores calibrated predictions with the paper's [`metrics`], and [`baseline`] is the
+//! frozen-feature regressor of the Table 1 comparison.
 
+pub mod baseline;
 pub mod bench;
+pub mod calibrate;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod eval;
+pub mod labeled;
 pub mod losses;
+pub mod metrics;
 pub mod optim;
 pub mod perceptual;
 pub mod run;

@@ -1,4 +1,5 @@
-//! `ssv-train`: train V and S on an unlabeled image folder, list presets, and benchmark.
+//! `ssv-train`: train V and S on an unlabeled image folder, list presets, benchmark, and, with
+//! a labeled folder, calibrate, evaluate and run the frozen-feature baseline.
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -12,6 +13,8 @@ use candle_core::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
+use ssv_train::calibrate::{self, CalibrateOptions, Method};
+use ssv_train::labeled::{LabeledFolder, Skipped};
 use ssv_train::session::{self, Overrides, TrainOptions};
 use ssv_train::TrainConfig;
 
@@ -102,6 +105,54 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Fit the map from V's angles to a labeled folder's on --n of its images (into --out)
+    Calibrate {
+        #[arg(long, value_name = "V.safetensors")]
+        model: PathBuf,
+        /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
+        #[arg(long, value_name = "DIR")]
+        labeled: PathBuf,
+        /// Images drawn for the fit
+        #[arg(long, default_value_t = calibrate::DEFAULT_N)]
+        n: usize,
+        /// Seed of the draw (the baseline draws the same images for the same --n and --seed)
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value_t)]
+        method: Method,
+        /// The checkpoint with the calibration set (may be --model itself)
+        #[arg(long, value_name = "V-cal.safetensors")]
+        out: PathBuf,
+    },
+    /// Score a calibrated V on the labeled images its calibration was not fitted on
+    Eval {
+        #[arg(long, value_name = "V.safetensors")]
+        model: PathBuf,
+        #[arg(long, value_name = "DIR")]
+        labeled: PathBuf,
+        /// One JSON line instead of a table
+        #[arg(long)]
+        json: bool,
+    },
+    /// Ridge regression from an untrained V's features, fitted on the calibration's images
+    Baseline {
+        /// V to take features from (else a fresh one: --preset and --init-seed)
+        #[arg(long, value_name = "V.safetensors", required_unless_present = "preset")]
+        model: Option<PathBuf>,
+        #[arg(long, conflicts_with = "model", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
+        preset: Option<String>,
+        /// Seed of the fresh V's weights (as `train --seed` draws them)
+        #[arg(long, default_value_t = 0, requires = "preset")]
+        init_seed: u64,
+        #[arg(long, value_name = "DIR")]
+        labeled: PathBuf,
+        #[arg(long, default_value_t = calibrate::DEFAULT_N)]
+        n: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn device(kind: DeviceKind) -> Result<Device> {
@@ -152,6 +203,89 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Calibrate {
+            model,
+            labeled,
+            n,
+            seed,
+            method,
+            out,
+        } => {
+            let folder = LabeledFolder::read(&labeled)?;
+            let mut checkpoint = ssv_core::Checkpoint::load(&model, &Device::Cpu)?;
+            let options = CalibrateOptions { n, seed, method };
+            let summary = calibrate::calibrate(&mut checkpoint, &folder, &options)?;
+            warn(&summary.warnings, &summary.skipped);
+            checkpoint.save(&out)?;
+            let cal = &summary.calibration;
+            println!(
+                "calibrated ({}) on {} images of {}, seed {seed}: {}",
+                method.name(),
+                cal.images.len(),
+                folder.labels.display(),
+                out.display()
+            );
+            println!("{}", serde_json::to_string(&cal.map)?);
+            println!(
+                "on the calibration images: MAE mean {:.2} deg, median geodesic {:.2} deg",
+                summary.fit.mae_deg.mean, summary.fit.median_geodesic_deg
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Eval {
+            model,
+            labeled,
+            json,
+        } => {
+            let folder = LabeledFolder::read(&labeled)?;
+            let predictor = ssv_infer::Predictor::load(&model)?;
+            let outcome = ssv_train::eval::evaluate(&predictor, &folder, calibrate::BATCH_SIZE)?;
+            warn(&outcome.warnings, &outcome.skipped);
+            eprintln!(
+                "{} images scored ({}), {} calibration images excluded, {} unreadable skipped",
+                outcome.report.n,
+                if outcome.calibrated {
+                    "calibrated"
+                } else {
+                    "raw"
+                },
+                outcome.excluded,
+                outcome.skipped.len()
+            );
+            report(&outcome.report, json)
+        }
+        Command::Baseline {
+            model,
+            preset: preset_name,
+            init_seed,
+            labeled,
+            n,
+            seed,
+            json,
+        } => {
+            let folder = LabeledFolder::read(&labeled)?;
+            let checkpoint = match (&model, &preset_name) {
+                (Some(path), _) => ssv_core::Checkpoint::load(path, &Device::Cpu)?,
+                (None, Some(name)) => ssv_train::baseline::untrained_checkpoint(
+                    &preset(name)?,
+                    init_seed,
+                    &Device::Cpu,
+                )?,
+                (None, None) => bail!("give --model or --preset"),
+            };
+            let net = checkpoint.viewpoint_net()?.freeze()?;
+            let outcome = ssv_train::baseline::baseline(&net, &folder, n, seed)?;
+            warn(&[], &outcome.skipped);
+            eprintln!(
+                "ridge on {} features of {} images (lambda {:.4e} by leave-one-out, RMSE {:.2} deg); {} unreadable skipped",
+                outcome.features,
+                outcome.fitted,
+                outcome.lambda,
+                outcome.loo_rmse_deg,
+                outcome.skipped.len()
+            );
+            report(&outcome.report, json)
+        }
         Command::Presets { json } => presets(json),
         Command::Bench {
             preset: name,
@@ -285,6 +419,23 @@ fn run(cli: Cli) -> Result<ExitCode> {
             })
         }
     }
+}
+
+fn warn(warnings: &[String], skipped: &[Skipped]) {
+    for w in warnings {
+        eprintln!("warning: {w}");
+    }
+    for s in skipped {
+        eprintln!("warning: skipped {}: {}", s.path.display(), s.reason);
+    }
+}
+
+fn report(report: &ssv_train::metrics::EvalReport, json: bool) -> Result<ExitCode> {
+    match json {
+        true => println!("{}", serde_json::to_string(report)?),
+        false => print!("{}", report.table()),
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn presets(json: bool) -> Result<ExitCode> {

@@ -516,7 +516,7 @@ fn frozen_view(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
 /// Redraws every N(0, 1)-initialised variable (equalized-lr weights end in `weight`; S's
 /// learned constant) from `rng`, in name order, so that initialisation follows the run's seed
 /// (candle's own CPU generator cannot be seeded).
-fn reseed_normal_weights(vars: &VarMap, rng: &mut impl rand::Rng) -> Result<()> {
+pub(crate) fn reseed_normal_weights(vars: &VarMap, rng: &mut impl rand::Rng) -> Result<()> {
     let data = vars.data().lock().expect("VarMap lock poisoned");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
