@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -11,11 +11,14 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
 use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
 use ssv_train::calibrate::{self, CalibrateOptions, Method};
+use ssv_train::config::AdamConfig;
 use ssv_train::labeled::{LabeledFolder, Skipped};
 use ssv_train::session::{self, Overrides, TrainOptions};
+use ssv_train::supervised::{self, Budget, LabeledImages, SupervisedConfig};
 use ssv_train::TrainConfig;
 
 // Training allocates and frees large tensors at a high rate: with memory going back to the OS
@@ -85,6 +88,29 @@ enum Command {
         /// Training config JSON (any subset of the fields of `config.json`'s "train")
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Train V directly on a labeled folder (the reproduction's supervised upper bound)
+    Supervise {
+        /// Labeled folder: DIR/labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) and images
+        #[arg(long)]
+        labeled: PathBuf,
+        #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
+        preset: String,
+        /// Run folder: v-latest.safetensors and metrics.jsonl
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        steps: Option<u64>,
+        #[arg(long)]
+        minutes: Option<f64>,
+        #[arg(long, default_value_t = 16)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 5e-4)]
+        lr: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceKind,
     },
     /// List the presets with their resolution, style size and GMACs per image
     Presets {
@@ -287,6 +313,31 @@ fn run(cli: Cli) -> Result<ExitCode> {
             report(&outcome.report, json)
         }
         Command::Presets { json } => presets(json),
+        Command::Supervise {
+            labeled,
+            preset: name,
+            out,
+            steps,
+            minutes,
+            batch_size,
+            lr,
+            seed,
+            device: kind,
+        } => supervise(
+            &labeled,
+            &preset(&name)?,
+            &out,
+            SupervisedConfig {
+                batch_size,
+                seed,
+                budget: Budget { steps, minutes },
+                adam: AdamConfig {
+                    lr,
+                    ..SupervisedConfig::default().adam
+                },
+            },
+            &device(kind)?,
+        ),
         Command::Bench {
             preset: name,
             batch_size,
@@ -436,6 +487,61 @@ fn report(report: &ssv_train::metrics::EvalReport, json: bool) -> Result<ExitCod
         false => print!("{}", report.table()),
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn supervise(
+    labeled: &Path,
+    model: &ModelConfig,
+    out: &Path,
+    config: SupervisedConfig,
+    device: &Device,
+) -> Result<ExitCode> {
+    if config.budget.steps.is_none() && config.budget.minutes.is_none() {
+        bail!("give --steps N or --minutes M");
+    }
+    let folder = LabeledFolder::read(labeled)?;
+    let samples: Vec<_> = folder
+        .images
+        .iter()
+        .map(|image| (image.path.clone(), image.truth))
+        .collect();
+    eprintln!("decoding {} labeled images", samples.len());
+    let data = LabeledImages::decode(&samples, model.v.resolution as u32)?;
+    let bar = progress_bar(config.budget.steps);
+    let summary = supervised::train(model, &config, &data, out, device, |step, loss| {
+        bar.set_position(step);
+        bar.set_message(format!("loss {loss:.4}"));
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "done: {} steps in {:.0} s, final loss {:.4}; wrote {}",
+        summary.steps,
+        summary.seconds,
+        summary.final_loss,
+        summary.model.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Steps, rate and loss on stderr when it is a terminal; hidden otherwise.
+fn progress_bar(steps: Option<u64>) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let (bar, template) = match steps {
+        Some(n) => (
+            ProgressBar::new(n),
+            "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
+        ),
+        None => (
+            ProgressBar::no_length(),
+            "{pos} steps {per_sec} {elapsed} {msg}",
+        ),
+    };
+    if let Ok(style) = ProgressStyle::with_template(template) {
+        bar.set_style(style);
+    }
+    bar
 }
 
 fn presets(json: bool) -> Result<ExitCode> {
