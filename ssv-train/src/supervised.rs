@@ -258,7 +258,7 @@ pub fn train(
         );
         metrics.push('\n');
         progress(step, loss_value);
-        if step % 500 == 0 {
+        if step.is_multiple_of(500) {
             save(&metrics)?;
         }
     }

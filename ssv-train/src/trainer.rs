@@ -363,7 +363,7 @@ impl Trainer {
             let out_fake = self.v.forward(&fake)?;
             if on.dis {
                 let every = cfg.gradient_penalty_every;
-                let eps = (self.step % every == 0).then_some(&eps);
+                let eps = self.step.is_multiple_of(every).then_some(&eps);
                 let d = losses::l_dis(&self.v, &out_real.score, &out_fake.score, real, &fake, eps)?;
                 totals.add("L_dis.wasserstein", &d.wasserstein, 1.0)?;
                 totals.add("L_dis.drift", &d.drift, w.drift)?;
