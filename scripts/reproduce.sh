@@ -3,11 +3,12 @@
 # upper bound and a frozen-feature baseline, all with the same network and wall-time budget,
 # calibrated on 100 labeled test images and scored on the other 900 (SPEC section 6).
 #
-#   scripts/reproduce.sh [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K]
+#   scripts/reproduce.sh [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K] [--jobs 1|2]
 #
 # Writes docs/results.md (the table, the commands, the wall times) and docs/results/ (the
-# SSV-Full run's sample grid, viewpoint sweeps and loss curves). About 2 hours on a 2-core CPU
-# with the defaults; the work folder keeps every run for inspection.
+# SSV-Full run's sample grid, viewpoint sweeps and loss curves). With the defaults (25 minutes
+# per run, two runs at a time) about an hour on a 2-core CPU; the work folder keeps every run,
+# its log and its evaluation for inspection, and a rerun skips the steps already done.
 set -euo pipefail
 
 minutes=25
@@ -17,6 +18,8 @@ train_n=20000
 test_n=1000
 seed=0
 category=head
+jobs=2
+threads=1
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --minutes) minutes=$2; shift 2 ;;
@@ -24,7 +27,8 @@ while [[ $# -gt 0 ]]; do
         --work) work=$2; shift 2 ;;
         --train-n) train_n=$2; shift 2 ;;
         --seed) seed=$2; shift 2 ;;
-        -h|--help) sed -n 2,11p "$0"; exit 0 ;;
+        --jobs) jobs=$2; threads=$((jobs >= 2 ? 1 : 2)); shift 2 ;;
+        -h|--help) sed -n 2,12p "$0"; exit 0 ;;
         *) echo "unknown argument: $1" >&2; exit 2 ;;
     esac
 done
@@ -57,31 +61,51 @@ fi
 
 # S samples viewpoints from the collection's ranges (azimuth +-80, elevation +-40, tilt +-30
 # degrees), as the paper's released command does for faces with its own ranges.
-sampling='"sampling": {"azimuth": [-1.396, 1.396], "elevation": [-0.698, 0.698], "tilt": [-0.524, 0.524]}'
+# The gradient penalty runs on every 4th V step with 4x its weight (lazy regularisation, as in
+# StyleGAN2): a quarter of its cost, a fifth more steps within the budget.
+sampling='"sampling": {"azimuth": [-1.396, 1.396], "elevation": [-0.698, 0.698], "tilt": [-0.524, 0.524]}, "gradient_penalty_every": 4'
 mkdir -p "$work/configs"
 echo "{$sampling}" > "$work/configs/full.json"
 echo "{$sampling, \"losses\": {\"imc\": false}}" > "$work/configs/no-imc.json"
 echo "{$sampling, \"losses\": {\"imc\": false, \"sym\": false}}" > "$work/configs/no-imc-sym.json"
 
-# 2-4. Training runs with the same budget, then calibration on 100 test images and scoring on
-# the other 900.
+# 2-4. Training runs with the same wall-time budget, two at a time with one core each (these
+# small networks gain little from a second thread: two single-threaded runs side by side do
+# nearly twice the steps of one run on two cores).
+export RAYON_NUM_THREADS=$threads CANDLE_NUM_THREADS=1
 train_ssv() {
     local name=$1
     if [[ ! -f $work/runs/$name/v-latest.safetensors ]]; then
         rm -rf "$work/runs/$name"
         run "$bin/ssv-train" train --data "$work/train/images" --preset "$preset" \
             --out "$work/runs/$name" --minutes "$minutes" --seed "$seed" \
-            --config "$work/configs/$name.json" --checkpoint-every 1000 --visuals-every 1000
+            --config "$work/configs/$name.json" --checkpoint-every 1000 --visuals-every 1000 \
+            > "$work/$name.log" 2>&1
     fi
 }
-train_ssv full
-train_ssv no-imc
-train_ssv no-imc-sym
-if [[ ! -f $work/runs/supervised/v-latest.safetensors ]]; then
-    rm -rf "$work/runs/supervised"
-    run "$bin/ssv-train" supervise --labeled "$work/train" --preset "$preset" \
-        --out "$work/runs/supervised" --minutes "$minutes" --seed "$seed"
-fi
+train_supervised() {
+    if [[ ! -f $work/runs/supervised/v-latest.safetensors ]]; then
+        rm -rf "$work/runs/supervised"
+        run "$bin/ssv-train" supervise --labeled "$work/train" --preset "$preset" \
+            --out "$work/runs/supervised" --minutes "$minutes" --seed "$seed" \
+            > "$work/supervised.log" 2>&1
+    fi
+}
+# Runs two commands side by side (or one after the other with --jobs 1) and fails if either does.
+pair() {
+    if [[ $jobs -ge 2 ]]; then
+        $1 & local a=$!
+        $2 & local b=$!
+        wait $a && wait $b
+    else
+        $1 && $2
+    fi
+}
+train_full() { train_ssv full; }
+train_no_imc() { train_ssv no-imc; }
+train_no_imc_sym() { train_ssv no-imc-sym; }
+pair train_full train_no_imc
+pair train_no_imc_sym train_supervised
 
 mkdir -p "$work/eval"
 for name in full no-imc no-imc-sym supervised; do
