@@ -14,6 +14,7 @@ pub mod perceptual;
 pub mod run;
 pub mod sampling;
 pub mod session;
+pub mod synth;
 pub mod trainer;
 pub mod visuals;
 

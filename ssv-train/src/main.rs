@@ -1,4 +1,5 @@
-//! `ssv-train`: train V and S on an unlabeled image folder, list presets, and benchmark.
+//! `ssv-train`: train V and S on an unlabeled image folder, list presets, benchmark, and
+//! render labeled synthetic collections.
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -102,6 +103,26 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Render a labeled synthetic collection: DIR/images/*.png and DIR/labels.csv
+    Synth {
+        /// head or car
+        #[arg(long)]
+        category: ssv_train::synth::Category,
+        /// Number of images
+        #[arg(long)]
+        n: usize,
+        /// Image side in pixels (at least 16)
+        #[arg(long, default_value_t = 64)]
+        size: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A new or empty folder
+        #[arg(long)]
+        out: PathBuf,
+        /// Rendering threads (default: all cores)
+        #[arg(long)]
+        threads: Option<usize>,
+    },
 }
 
 fn device(kind: DeviceKind) -> Result<Device> {
@@ -153,6 +174,33 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Presets { json } => presets(json),
+        Command::Synth {
+            category,
+            n,
+            size,
+            seed,
+            out,
+            threads,
+        } => {
+            let progress = std::io::stderr().is_terminal();
+            let options = ssv_train::synth::SynthOptions {
+                category,
+                n,
+                size,
+                seed,
+                out,
+                threads,
+                progress,
+            };
+            let report = ssv_train::synth::write_collection(&options)?;
+            eprintln!(
+                "wrote {} images and {} in {:.1} s",
+                report.images,
+                report.labels.display(),
+                report.seconds
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Bench {
             preset: name,
             batch_size,

@@ -1,0 +1,488 @@
+//! Labeled synthetic image collections: procedural heads and cars rendered in software at
+//! known viewpoints (`ssv-train synth`; docs/synthetic-data.md).
+//!
+//! Each image is one object of a [`Category`] with a random [`Style`] (proportions, colours,
+//! lighting, background, a small crop jitter) seen from a random [`Viewpoint`] uniform in the
+//! category's range, tightly cropped: the frame is a fixed canonical size per category, so the
+//! object fills most of it at every viewpoint.
+//!
+//! # Angle convention (SPEC section 3)
+//! S renders its canonical volume so that the output voxel at normalized `q = (x, y, z)` (x
+//! over the image width left to right, y over its height *top to bottom*, z the depth the
+//! camera looks along) samples the volume at `R q`, `R = R_az(a) R_el(e) R_ct(t)`
+//! ([`ssv_core::rotation::rotation_matrix`]). A canonical point `p` therefore appears at
+//! `q = R^T p`, and that is exactly what [`raster`] draws, orthographically: the camera sits at
+//! `z = -inf` looking towards `+z`, so the nearest surface is the one with the smallest `z`.
+//!
+//! Canonical frame of both categories: the object's front (face, bonnet) towards `-z`, its
+//! top towards `-y`, mirror-symmetric about `x = 0`; the viewpoint (0, 0, 0) shows the
+//! upright front with the object's own left side (`+x`) on the image's right. From there:
+//! - positive azimuth turns the object about its vertical axis so that its front swings
+//!   towards the image's right (a face at +90 looks right, in profile; 180 shows the back);
+//! - positive elevation pitches the front upwards: the camera looks from *below* (a face looks
+//!   up, a car shows its underside); looking down on an object is negative elevation;
+//! - positive tilt turns the image of the object counter-clockwise (its top moves left).
+//!
+//! Flipping an image horizontally gives the viewpoint `(-a, e, -t)` ([`Viewpoint::flip`]): the
+//! objects are symmetric, and with a light in the `x = 0` plane, no crop shift and a background
+//! without a horizontal gradient ([`Style::symmetric`]) the flipped render equals the render of
+//! the flipped viewpoint.
+//!
+//! # Determinism
+//! Image `i` of a collection with seed `s` draws its viewpoint, then its style, from the
+//! ChaCha8 stream `i` of seed `s` ([`sample`]), so a collection does not depend on the number
+//! of threads, and image `i` does not depend on `n`.
+
+pub mod car;
+pub mod head;
+pub mod mesh;
+pub mod raster;
+
+use std::fmt;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Instant;
+
+use image::RgbImage;
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Vector2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use ssv_core::Viewpoint;
+
+use crate::config::ViewpointRange;
+use car::CarStyle;
+use head::HeadStyle;
+use mesh::{Mesh, Vec3};
+use raster::{Background, Camera, Lighting};
+
+/// Samples per pixel side: each pixel is the mean of `SUPERSAMPLE^2` samples.
+pub const SUPERSAMPLE: u32 = 3;
+
+/// The file of labels, in the collection's folder.
+pub const LABELS_FILE: &str = "labels.csv";
+pub const LABELS_HEADER: &str = "file,azimuth_deg,elevation_deg,tilt_deg";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Category {
+    Head,
+    Car,
+}
+
+impl Category {
+    pub const ALL: [Category; 2] = [Category::Head, Category::Car];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Category::Head => "head",
+            Category::Car => "car",
+        }
+    }
+
+    /// The range viewpoints are drawn from, uniformly, in radians: heads azimuth +-80 deg,
+    /// elevation +-40, tilt +-30; cars the full azimuth circle `(-180, 180]`, elevation from 35
+    /// deg looking down to 5 deg looking up (`[-35, 5]` in this convention, where looking down
+    /// is negative), tilt +-10.
+    pub fn viewpoint_range(self) -> ViewpointRange {
+        let deg = |lo: f64, hi: f64| [lo.to_radians(), hi.to_radians()];
+        match self {
+            Category::Head => ViewpointRange {
+                azimuth: deg(-80.0, 80.0),
+                elevation: deg(-40.0, 40.0),
+                tilt: deg(-30.0, 30.0),
+            },
+            Category::Car => ViewpointRange {
+                azimuth: deg(-180.0, 180.0),
+                elevation: deg(-35.0, 5.0),
+                tilt: deg(-10.0, 10.0),
+            },
+        }
+    }
+
+    /// Canonical distance from the frame's centre to its edge (before the crop jitter): about
+    /// the radius of the object's bounding sphere (for heads without the neck and shoulders),
+    /// so that the object fills most of the frame and is hardly ever cut.
+    pub fn half_extent(self) -> f64 {
+        match self {
+            Category::Head => 1.12,
+            Category::Car => 1.12,
+        }
+    }
+}
+
+impl fmt::Display for Category {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Category {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Category::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| format!("unknown category {s:?} (head or car)"))
+    }
+}
+
+/// The object of one image.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Shape {
+    Head(HeadStyle),
+    Car(CarStyle),
+}
+
+/// Everything random about an image except its viewpoint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Style {
+    pub shape: Shape,
+    pub lighting: Lighting,
+    pub background: Background,
+    /// Object size relative to the category's frame (1: [`Category::half_extent`]).
+    pub crop_scale: f64,
+    /// Where the object's centre lands, in normalized frame coordinates ([-1, 1] across).
+    pub crop_shift: Vector2<f64>,
+}
+
+impl Style {
+    /// A random style: shape and colours, a light from the camera's side (somewhat above on
+    /// average), a background of one or two colours, object size +-5%, shift +-3% of the width.
+    pub fn sample(category: Category, rng: &mut impl Rng) -> Self {
+        let shape = match category {
+            Category::Head => Shape::Head(HeadStyle::sample(rng)),
+            Category::Car => Shape::Car(CarStyle::sample(rng)),
+        };
+        let direction = Vec3::new(
+            rng.random_range(-0.9..0.9),
+            rng.random_range(-0.9..0.3),
+            rng.random_range(-1.0..-0.3),
+        )
+        .normalize();
+        let lighting = Lighting {
+            direction,
+            intensity: rng.random_range(0.55..0.95),
+            ambient: rng.random_range(0.20..0.45),
+        };
+        let from = random_colour(rng);
+        let to = if rng.random_bool(0.3) {
+            from
+        } else {
+            random_colour(rng)
+        };
+        let angle = rng.random_range(0.0..std::f64::consts::TAU);
+        let background = Background {
+            from,
+            to,
+            direction: Vector2::new(angle.cos(), angle.sin()),
+        };
+        Self {
+            shape,
+            lighting,
+            background,
+            crop_scale: rng.random_range(0.95..1.05),
+            crop_shift: Vector2::new(rng.random_range(-0.06..0.06), rng.random_range(-0.06..0.06)),
+        }
+    }
+
+    pub fn category(&self) -> Category {
+        match self.shape {
+            Shape::Head(_) => Category::Head,
+            Shape::Car(_) => Category::Car,
+        }
+    }
+
+    /// The same object under a mirror-symmetric setting: the light moved into the `x = 0`
+    /// plane of the camera, no crop shift, a uniform background. Its renders of `(a, e, t)`
+    /// and `(-a, e, -t)` are mirror images of each other.
+    pub fn symmetric(&self) -> Self {
+        let d = self.lighting.direction;
+        let direction = Vec3::new(0.0, d.y, d.z)
+            .try_normalize(1e-9)
+            .unwrap_or(-Vec3::z());
+        Self {
+            shape: self.shape.clone(),
+            lighting: Lighting {
+                direction,
+                ..self.lighting
+            },
+            background: Background::uniform(self.background.from),
+            crop_scale: self.crop_scale,
+            crop_shift: Vector2::zeros(),
+        }
+    }
+
+    /// The object as a triangle mesh in its canonical frame.
+    pub fn mesh(&self) -> Mesh {
+        match &self.shape {
+            Shape::Head(h) => h.mesh(),
+            Shape::Car(c) => c.mesh(),
+        }
+    }
+
+    /// The crop of this style seen from `viewpoint`.
+    pub fn camera(&self, viewpoint: &Viewpoint) -> Camera {
+        Camera::new(
+            viewpoint,
+            self.category().half_extent() / self.crop_scale,
+            self.crop_shift,
+        )
+    }
+}
+
+/// A viewpoint uniform in the category's range ([`Category::viewpoint_range`]), each angle in
+/// `(lo, hi]`.
+pub fn sample_viewpoint(category: Category, rng: &mut impl Rng) -> Viewpoint {
+    let range = category.viewpoint_range();
+    let mut draw = |[lo, hi]: [f64; 2]| hi - (hi - lo) * rng.random::<f64>();
+    let azimuth = draw(range.azimuth);
+    let elevation = draw(range.elevation);
+    let tilt = draw(range.tilt);
+    Viewpoint::new(azimuth, elevation, tilt)
+}
+
+/// The viewpoint and style of image `index` of a collection with `seed`: drawn in that order
+/// from ChaCha8 stream `index` of `seed`.
+pub fn sample(category: Category, seed: u64, index: u64) -> (Viewpoint, Style) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(index);
+    let viewpoint = sample_viewpoint(category, &mut rng);
+    let style = Style::sample(category, &mut rng);
+    (viewpoint, style)
+}
+
+/// Renders `style`'s object seen from `viewpoint` into a `size x size` image.
+pub fn render(style: &Style, viewpoint: &Viewpoint, size: u32) -> RgbImage {
+    raster::render_mesh(
+        &style.mesh(),
+        &style.camera(viewpoint),
+        &style.lighting,
+        &style.background,
+        size,
+        SUPERSAMPLE,
+    )
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SynthError {
+    #[error("synth: {0}")]
+    Options(String),
+    #[error("{path}: already holds {what}; give a new or empty folder")]
+    OutputInUse { path: PathBuf, what: &'static str },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+    #[error("thread pool: {0}")]
+    Threads(#[from] rayon::ThreadPoolBuildError),
+    #[error("{path}:{line}: {reason}")]
+    Labels {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
+    move |source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// What `ssv-train synth` makes.
+#[derive(Debug, Clone)]
+pub struct SynthOptions {
+    pub category: Category,
+    /// Number of images.
+    pub n: usize,
+    /// Image side in pixels.
+    pub size: u32,
+    pub seed: u64,
+    /// The collection's folder: `images/00000.png ...` and `labels.csv` go in it.
+    pub out: PathBuf,
+    /// Rendering threads (all cores when `None`).
+    pub threads: Option<usize>,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct SynthReport {
+    pub images: usize,
+    pub labels: PathBuf,
+    pub seconds: f64,
+}
+
+/// One row of `labels.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Label {
+    /// Relative to the collection's folder, e.g. `images/00000.png`.
+    pub file: String,
+    pub viewpoint: Viewpoint,
+}
+
+/// The file name of image `index` in a collection of `n` (at least five digits).
+pub fn image_file(index: usize, n: usize) -> String {
+    let digits = n.saturating_sub(1).to_string().len().max(5);
+    format!("images/{index:0digits$}.png")
+}
+
+/// Renders the collection `options` describes into `options.out`. `labels.csv` is written
+/// last (under a temporary name, then renamed), so a folder without it is unfinished.
+pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthError> {
+    if options.n == 0 {
+        return Err(SynthError::Options("--n must be at least 1".into()));
+    }
+    if options.size < 16 {
+        return Err(SynthError::Options(format!(
+            "--size must be at least 16, got {}",
+            options.size
+        )));
+    }
+    if options.threads == Some(0) {
+        return Err(SynthError::Options("--threads must be at least 1".into()));
+    }
+    let out = &options.out;
+    let labels = out.join(LABELS_FILE);
+    if labels.exists() {
+        return Err(SynthError::OutputInUse {
+            path: out.clone(),
+            what: LABELS_FILE,
+        });
+    }
+    let images = out.join("images");
+    if images.exists() {
+        let mut entries = std::fs::read_dir(&images).map_err(io_error(&images))?;
+        if entries.next().is_some() {
+            return Err(SynthError::OutputInUse {
+                path: out.clone(),
+                what: "images/ (an unfinished collection?)",
+            });
+        }
+    }
+    std::fs::create_dir_all(&images).map_err(io_error(&images))?;
+
+    let start = Instant::now();
+    let bar = if options.progress {
+        let bar = ProgressBar::new(options.n as u64);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} images {per_sec} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(t) = options.threads {
+        pool = pool.num_threads(t);
+    }
+    let pool = pool.build()?;
+    let (category, n, size, seed) = (options.category, options.n, options.size, options.seed);
+    let rows: Vec<Label> = pool.install(|| {
+        (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let (viewpoint, style) = sample(category, seed, i as u64);
+                let file = image_file(i, n);
+                let path = out.join(&file);
+                render(&style, &viewpoint, size)
+                    .save_with_format(&path, image::ImageFormat::Png)
+                    .map_err(|source| SynthError::Image { path, source })?;
+                bar.inc(1);
+                Ok(Label { file, viewpoint })
+            })
+            .collect::<Result<_, SynthError>>()
+    })?;
+    bar.finish_and_clear();
+
+    let partial = out.join(format!("{LABELS_FILE}.partial"));
+    let mut text = String::with_capacity(64 * (n + 1));
+    text.push_str(LABELS_HEADER);
+    text.push('\n');
+    for row in &rows {
+        let [a, e, t] = row.viewpoint.to_deg();
+        text.push_str(&format!("{},{a},{e},{t}\n", row.file));
+    }
+    let mut file = std::fs::File::create(&partial).map_err(io_error(&partial))?;
+    file.write_all(text.as_bytes())
+        .and_then(|()| file.sync_all())
+        .map_err(io_error(&partial))?;
+    std::fs::rename(&partial, &labels).map_err(io_error(&labels))?;
+    Ok(SynthReport {
+        images: n,
+        labels,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Reads a `labels.csv` written by [`write_collection`].
+pub fn read_labels(path: &Path) -> Result<Vec<Label>, SynthError> {
+    let text = std::fs::read_to_string(path).map_err(io_error(path))?;
+    let bad = |line: usize, reason: String| SynthError::Labels {
+        path: path.to_path_buf(),
+        line,
+        reason,
+    };
+    let mut lines = text.lines();
+    match lines.next() {
+        Some(h) if h.trim() == LABELS_HEADER => {}
+        other => {
+            return Err(bad(
+                1,
+                format!("expected the header {LABELS_HEADER:?}, got {other:?}"),
+            ))
+        }
+    }
+    lines
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(k, l)| {
+            let fields: Vec<&str> = l.trim().split(',').collect();
+            let [file, a, e, t] = fields[..] else {
+                return Err(bad(
+                    k + 2,
+                    format!("expected 4 fields, got {}", fields.len()),
+                ));
+            };
+            let deg = |s: &str| {
+                s.parse::<f64>()
+                    .map_err(|err| bad(k + 2, format!("{s:?}: {err}")))
+            };
+            Ok(Label {
+                file: file.to_string(),
+                viewpoint: Viewpoint::from_deg(deg(a)?, deg(e)?, deg(t)?),
+            })
+        })
+        .collect()
+}
+
+/// `rgb` with each channel moved by up to `amount` (clamped to [0, 1]).
+fn jitter(rng: &mut impl Rng, rgb: [f32; 3], amount: f32) -> [f32; 3] {
+    rgb.map(|c| (c + rng.random_range(-amount..=amount)).clamp(0.0, 1.0))
+}
+
+fn random_colour(rng: &mut impl Rng) -> [f32; 3] {
+    std::array::from_fn(|_| rng.random_range(0.05f32..0.95))
+}
+
+fn lerp3(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
+    std::array::from_fn(|k| a[k] + (b[k] - a[k]) * t)
+}
+
+fn pick<T: Copy>(rng: &mut impl Rng, items: &[T]) -> T {
+    items[rng.random_range(0..items.len())]
+}
