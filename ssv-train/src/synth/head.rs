@@ -1,5 +1,5 @@
-//! A procedural human head: skull and jaw, hair over the top and back, eyes with irises,
-//! eyebrows, nose, lips, ears, neck and shoulders.
+//! A procedural human head: a skull narrowing to the jaw, hair over the top and back, eyes
+//! with irises and pupils, eyebrows, nose, lips, ears, neck and shoulders.
 //!
 //! Canonical frame (see [`super`]): the head's centre at the origin, the face towards `-z`,
 //! the top of the head towards `-y`, the subject's left ear at `+x`. Every part is symmetric
@@ -250,7 +250,7 @@ impl HeadStyle {
         ));
         let ear = self.ear_size;
         side.extend(&ellipsoid(
-            Vec3::new(s.x * (1.0 - 0.02 * self.jaw_taper) - 0.02, 0.06, 0.02),
+            Vec3::new(s.x - 0.02, 0.06, 0.02),
             Vec3::new(0.06, 0.17 * ear, 0.11 * ear),
             &rotation_y(-0.35),
             16,
