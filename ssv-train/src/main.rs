@@ -1,5 +1,4 @@
-//! `ssv-train`: train V and S on an unlabeled image folder, list presets, benchmark, and
-//! render labeled synthetic collections.
+//! `ssv-train`: train V and S on an unlabeled image folder, list presets, and benchmark.
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
