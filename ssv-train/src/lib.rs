@@ -25,6 +25,7 @@ pub mod run;
 pub mod sampling;
 pub mod session;
 pub mod supervised;
+pub mod synth;
 pub mod trainer;
 pub mod visuals;
 
