@@ -39,7 +39,7 @@ cargo build --release -p ssv-train -p ssv-infer
 bin=target/release
 mkdir -p "$work"
 log=$work/commands.log
-: > "$log"
+touch "$log"  # a record of every command run in this work folder, reruns included
 
 # Runs a command, echoing it, and records it with its wall time in the log.
 run() {

@@ -2,8 +2,10 @@
 """Writes docs/results.md from the outputs of scripts/reproduce.sh (standard library only)."""
 
 import argparse
+import csv
 import json
 import pathlib
+import struct
 
 ROWS = [
     ("baseline", "Frozen untrained V features + linear regression (100 images)"),
@@ -19,6 +21,29 @@ def steps_of(run: pathlib.Path) -> int:
     if not metrics.exists():
         return 0
     return sum(1 for line in metrics.read_text().splitlines() if line.strip())
+
+
+def safetensors_metadata(path: pathlib.Path) -> dict:
+    with open(path, "rb") as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        return json.loads(f.read(n)).get("__metadata__", {})
+
+
+def mean_predictor(work: pathlib.Path) -> dict:
+    """MAE of always answering the mean angle of the calibration images (SSV-Full's draw)."""
+    calibration = json.loads(safetensors_metadata(work / "runs" / "full" / "v-cal.safetensors")["ssv.calibration"])
+    used = set(calibration["images"])
+    with open(work / "test" / "labels.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    keys = ["azimuth", "elevation", "tilt"]
+    fit = [r for r in rows if r["file"] in used]
+    scored = [r for r in rows if r["file"] not in used]
+    mae = {}
+    for k in keys:
+        mean = sum(float(r[f"{k}_deg"]) for r in fit) / len(fit)
+        mae[k] = sum(abs(float(r[f"{k}_deg"]) - mean) for r in scored) / len(scored)
+    mae["mean"] = sum(mae[k] for k in keys) / 3
+    return {"n": len(scored), "mae_deg": mae}
 
 
 def main() -> None:
@@ -40,6 +65,14 @@ def main() -> None:
     )
     out.append("| Method | Azimuth | Elevation | Tilt | MAE | median geodesic | Acc@pi/6 | n | steps |")
     out.append("|---|---|---|---|---|---|---|---|---|")
+    try:
+        m = mean_predictor(work)["mae_deg"]
+        out.append(
+            f"| Mean angle of the 100 calibration images (reference) | {m['azimuth']:.1f} "
+            f"| {m['elevation']:.1f} | {m['tilt']:.1f} | **{m['mean']:.1f}** | - | - | 900 | - |"
+        )
+    except (OSError, KeyError, ValueError) as e:
+        out.append(f"| Mean angle (could not compute: {e}) | - | - | - | - | - | - | - | - |")
     for key, label in ROWS:
         path = work / "eval" / f"{key}.json"
         if not path.exists():
