@@ -14,8 +14,6 @@
 //! images) or fewer. Leave-one-out keeps the standardisation of all n images: the centring is
 //! exactly the intercept's, the scaling is a fixed reparametrisation.
 
-use std::collections::HashMap;
-
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
@@ -215,13 +213,7 @@ pub fn untrained_checkpoint(model: &ModelConfig, seed: u64, device: &Device) -> 
         VarBuilder::from_varmap(&vars, DType::F32, device).pp(prefix::V),
     )?;
     crate::trainer::reseed_normal_weights(&vars, &mut sampling::rng(seed, 0, Purpose::Init))?;
-    let tensors: HashMap<String, candle_core::Tensor> = vars
-        .data()
-        .lock()
-        .expect("VarMap lock poisoned")
-        .iter()
-        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
-        .collect();
+    let tensors = crate::trainer::detached_tensors(&vars);
     Ok(Checkpoint::new(model.clone(), tensors))
 }
 

@@ -7,7 +7,6 @@
 //! `(seed, step)`, and each image is mirrored with probability 1/2 with its label flipped to
 //! `(-a, e, -t)`: the same symmetry SSV's `L_sym` relies on, used here as augmentation.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -27,7 +26,7 @@ use crate::data::rgb_to_chw;
 use crate::error::{Result, TrainError};
 use crate::optim::Adam;
 use crate::sampling::{rng, Purpose};
-use crate::trainer::reseed_normal_weights;
+use crate::trainer::{detached_tensors, reseed_normal_weights};
 
 /// Settings of a supervised run.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -214,13 +213,7 @@ pub fn train(
     let mut metrics = String::new();
     let started = Instant::now();
     let save = |metrics: &str| -> Result<()> {
-        let tensors: HashMap<String, Tensor> = vars
-            .data()
-            .lock()
-            .expect("VarMap lock poisoned")
-            .iter()
-            .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
-            .collect();
+        let tensors = detached_tensors(&vars);
         Checkpoint::new(model.clone(), tensors).save(&model_path)?;
         write_atomic(&metrics_path, metrics.as_bytes()).map_err(|source| TrainError::Io {
             path: metrics_path.clone(),

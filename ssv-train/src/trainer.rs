@@ -470,9 +470,7 @@ impl Trainer {
     pub fn checkpoint(&self) -> Result<Checkpoint> {
         let mut tensors = HashMap::new();
         for vars in [&self.v_vars, &self.s_vars, &self.ema_vars] {
-            for (name, var) in vars.data().lock().expect("VarMap lock poisoned").iter() {
-                tensors.insert(name.clone(), var.as_tensor().detach());
-            }
+            tensors.extend(detached_tensors(vars));
         }
         tensors.extend(self.opt_v.state(ADAM_V));
         tensors.extend(self.opt_s.state(ADAM_S));
@@ -491,28 +489,25 @@ impl Trainer {
 
     /// V alone, ready for `ssv-infer`.
     pub fn viewpoint_checkpoint(&self) -> Checkpoint {
-        let tensors = self
-            .v_vars
-            .data()
-            .lock()
-            .expect("VarMap lock poisoned")
-            .iter()
-            .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
-            .collect();
+        let tensors = detached_tensors(&self.v_vars);
         Checkpoint::new(self.model.clone(), tensors)
     }
+}
+
+/// Detached views of `vars`' tensors by name: the current values, recording no gradient.
+pub(crate) fn detached_tensors(vars: &VarMap) -> HashMap<String, Tensor> {
+    vars.data()
+        .lock()
+        .expect("VarMap lock poisoned")
+        .iter()
+        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
+        .collect()
 }
 
 /// A `VarBuilder` over detached views of `vars` (names unchanged): a network built on it reads
 /// the current weights but records no gradient for them.
 fn frozen_view(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
-    let tensors: HashMap<String, Tensor> = vars
-        .data()
-        .lock()
-        .expect("VarMap lock poisoned")
-        .iter()
-        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
-        .collect();
+    let tensors = detached_tensors(vars);
     VarBuilder::from_tensors(tensors, DType::F32, device)
 }
 
