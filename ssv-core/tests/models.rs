@@ -303,7 +303,22 @@ fn half_precision_is_accepted_and_other_dtypes_are_refused() {
                 assert!(ok, "{dtype:?} should be refused");
                 let t = &back.tensors["v.stem.weight"];
                 assert_eq!(t.dtype(), DType::F32);
-                assert!(max_abs_diff(t, &ckpt.tensors["v.stem.weight"]) < 1e-2);
+                // Rounding to bf16 keeps 8 significant bits, so the error is relative:
+                // |x - round(x)| <= 2^-8 |x|. An absolute bound fails on large weights.
+                let orig = &ckpt.tensors["v.stem.weight"];
+                let excess = ((t - orig).unwrap().abs().unwrap()
+                    - (orig.abs().unwrap() * 2f64.powi(-8)).unwrap())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(D::Minus1)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+                assert!(
+                    excess <= 1e-7,
+                    "{dtype:?}: rounding error exceeds 2^-8 |x| by {excess}"
+                );
             }
             Err(e) => {
                 assert!(!ok, "{dtype:?}: {e}");
