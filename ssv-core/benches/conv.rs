@@ -12,6 +12,7 @@ use ssv_core::layers::activation::leaky_relu;
 use ssv_core::layers::conv2d::{conv2d, conv2d_with_algo, Conv2dAlgo};
 use ssv_core::layers::fused::instance_norm_leaky_relu;
 use ssv_core::layers::norm::instance_norm;
+use ssv_core::layers::winograd::Winograd3x3;
 use std::time::Instant;
 
 /// One conv layer: (Cin, Cout, kernel, padding, H = W).
@@ -394,12 +395,13 @@ fn net_table(batch_one_only: bool) -> Result<()> {
 }
 
 /// Per official layer, CPU seconds (all threads, schedstat) of the conv as `Auto` runs it, of
-/// the direct kernel, and of one matmul of the same FLOPs: robust to a loaded host.
+/// the direct kernel, of Winograd F(2x2, 3x3) (3x3 layers), and of one matmul of the same
+/// FLOPs: robust to a loaded host.
 fn cpu_table(batch: usize) -> Result<()> {
     println!("\n## official V, batch {batch}: CPU ms (GFLOP per CPU s)");
-    println!("| layer | conv (auto) | direct | matmul | auto/matmul |");
-    println!("|---|---|---|---|---|");
-    let (mut tc, mut tf, mut tm) = (0., 0., 0.);
+    println!("| layer | conv (auto) | direct | winograd | matmul | auto/matmul | winograd/auto |");
+    println!("|---|---|---|---|---|---|---|");
+    let (mut tc, mut tf, mut tw, mut tm) = (0., 0., 0., 0.);
     for l @ &(ci, co, k, p, h) in &OFFICIAL[1..] {
         let flops = 2. * macs(l) * batch as f64;
         let x = randn(&[batch, ci, h, h])?;
@@ -407,35 +409,47 @@ fn cpu_table(batch: usize) -> Result<()> {
         let o = h + 2 * p + 1 - k;
         let a = randn(&[co, ci * k * k])?;
         let b = randn(&[ci * k * k, batch * o * o])?;
+        let wino = (k == 3).then(|| Winograd3x3::new(&w)).transpose()?;
         let t = race_cpu(
             reps_for(flops, 0.5),
             &mut [
                 &mut || sync(&conv2d(&x, &w, p)?),
                 &mut || sync(&conv2d_with_algo(&x, &w, p, Conv2dAlgo::Direct)?),
+                &mut || match &wino {
+                    Some(wino) => sync(&wino.forward(&x)?),
+                    None => sync(&conv2d(&x, &w, p)?),
+                },
                 &mut || sync(&a.matmul(&b)?),
             ],
         )?;
+        // GFLOP per CPU second of the direct algorithm's FLOPs, whatever algorithm ran.
         let g = |s: f64| flops / s / 1e9;
         println!(
-            "| {ci}->{co} {k}x{k} @{h} | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.2} |",
+            "| {ci}->{co} {k}x{k} @{h} | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.1} ({:.0}) | {:.2} | {:.2} |",
             t[0].1 * 1e3,
             g(t[0].1),
             t[1].1 * 1e3,
             g(t[1].1),
             t[2].1 * 1e3,
             g(t[2].1),
-            t[0].1 / t[2].1
+            t[3].1 * 1e3,
+            g(t[3].1),
+            t[0].1 / t[3].1,
+            t[2].1 / t[0].1,
         );
         tc += t[0].1;
         tf += t[1].1;
-        tm += t[2].1;
+        tw += t[2].1;
+        tm += t[3].1;
     }
     println!(
-        "| all | {:.1} | {:.1} | {:.1} | {:.2} |",
+        "| all | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} |",
         tc * 1e3,
         tf * 1e3,
+        tw * 1e3,
         tm * 1e3,
-        tc / tm
+        tc / tm,
+        tw / tc
     );
     Ok(())
 }

@@ -87,7 +87,8 @@ impl FinalBlock {
 }
 
 /// The backbone's convolutions with the equalized-lr scale folded into detached weights: the
-/// inference graph, where each conv -> IN -> LReLU runs as one fused kernel.
+/// inference graph, where each conv -> IN -> LReLU runs as one fused kernel (and, once frozen,
+/// the 3x3 convs by Winograd F(2x2, 3x3)).
 #[derive(Debug, Clone)]
 struct FoldedBackbone {
     /// The stem actually computed (the second stem when the first block is skipped).
@@ -99,6 +100,20 @@ struct FoldedBackbone {
 }
 
 impl FoldedBackbone {
+    /// Precomputes Winograd weights for every 3x3 conv (see `layers::winograd`): once per
+    /// frozen net, as the transform costs a pass over the weights.
+    fn with_winograd(self) -> Result<Self> {
+        Ok(Self {
+            blocks: self
+                .blocks
+                .into_iter()
+                .map(|[c1, c2]| Ok([c1.with_winograd()?, c2.with_winograd()?]))
+                .collect::<Result<_>>()?,
+            final_conv1: self.final_conv1.with_winograd()?,
+            ..self
+        })
+    }
+
     fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let mut xs = match self.pool_before_stem {
             true => bilinear::downsample2x(images)?.apply(&self.stem)?,
@@ -200,7 +215,7 @@ impl ViewpointNet {
     /// built from are not seen by `predict` (training uses [`Self::forward`], which always
     /// reads them).
     pub fn freeze(mut self) -> Result<Self> {
-        self.frozen = Some(Arc::new(self.folded_backbone()?));
+        self.frozen = Some(Arc::new(self.folded_backbone()?.with_winograd()?));
         Ok(self)
     }
 

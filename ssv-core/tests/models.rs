@@ -88,11 +88,14 @@ fn tiny_v_outputs_have_the_documented_shapes() {
 fn prediction_is_batch_invariant_and_equals_training_graph_on_one_image() {
     let cfg = ModelConfig::tiny();
     let v = random_checkpoint(&cfg, false).viewpoint_net().unwrap();
+    // Frozen, the 3x3 convs run by Winograd where the batch has enough pixels (the 8x8
+    // block at batch 4 but not at batch 1), so this also checks the two algorithms agree.
+    let frozen = v.clone().freeze().unwrap();
     let batch = images(4, 32, 2);
-    let together = v.predict(&batch).unwrap();
+    let together = frozen.predict(&batch).unwrap();
     for i in 0..4 {
         let one = batch.narrow(0, i, 1).unwrap();
-        let alone = v.predict(&one).unwrap();
+        let alone = frozen.predict(&one).unwrap();
         let trained_graph = v.forward(&one).unwrap();
         for (a, b) in [
             (&alone.style, &together.style.narrow(0, i, 1).unwrap()),

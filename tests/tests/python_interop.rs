@@ -24,7 +24,7 @@ use ssv_core::calibration::{CalibrationMap, LinearMap};
 use ssv_core::checkpoint::{prefix, Checkpoint, CheckpointError};
 use ssv_core::config::PRESETS;
 use ssv_core::shapes::{parameter_count, synthesis_net_shapes, viewpoint_net_shapes, ShapeTable};
-use ssv_core::{Calibration, ModelConfig, VConfig};
+use ssv_core::{Calibration, ModelConfig, VConfig, VOutput};
 
 const MANIFEST_DIR: &str = env!("CARGO_MANIFEST_DIR");
 
@@ -312,7 +312,16 @@ fn assert_predict_matches_numpy(cfg: &ModelConfig, images: &Tensor) {
     run_python("ssv_reference.py", &[&"predict", &model, &input, &output]);
     let reference = candle_core::safetensors::load(&output, &Device::Cpu).unwrap();
 
-    let out = ckpt.viewpoint_net().unwrap().predict(images).unwrap();
+    let net = ckpt.viewpoint_net().unwrap();
+    // Unfrozen: direct convolution. Frozen (what `ssv-infer` runs): Winograd for the 3x3 convs
+    // with enough pixels.
+    for net in [net.clone(), net.freeze().unwrap()] {
+        assert_heads_match(cfg, &net.predict(images).unwrap(), &reference);
+    }
+}
+
+fn assert_heads_match(cfg: &ModelConfig, out: &VOutput, reference: &HashMap<String, Tensor>) {
+    let out = out.clone();
     let mut ours = vec![
         ("score".to_string(), out.score),
         ("style".to_string(), out.style),

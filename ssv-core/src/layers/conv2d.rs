@@ -16,6 +16,7 @@
 //! penalty differentiates the input gradient once more). Other devices and dtypes use candle's
 //! built-in `conv2d`.
 
+use super::winograd::Winograd3x3;
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor, WithDType,
@@ -377,7 +378,7 @@ fn contiguous<'a, T>(data: &'a [T], layout: &Layout) -> Result<&'a [T]> {
 }
 
 /// The element types gemm runs on.
-trait Elem: WithDType {
+pub(super) trait Elem: WithDType {
     /// Whether [`Elem::correlate_direct`] has a kernel for this type on this CPU.
     fn has_direct() -> bool {
         false
@@ -432,7 +433,7 @@ impl Elem for f32 {
 
 /// A strided matrix inside a slice: element (r, c) at `offset + r * rs + c * cs`.
 #[derive(Debug, Clone, Copy)]
-struct View {
+pub(super) struct View {
     offset: usize,
     rows: usize,
     cols: usize,
@@ -441,7 +442,7 @@ struct View {
 }
 
 impl View {
-    fn dense(offset: usize, rows: usize, cols: usize, rs: usize) -> Self {
+    pub(super) fn dense(offset: usize, rows: usize, cols: usize, rs: usize) -> Self {
         Self {
             offset,
             rows,
@@ -468,7 +469,7 @@ impl View {
 
 /// `dst = lhs * rhs`, or `dst += lhs * rhs` when `accumulate`. Each view is checked against its
 /// slice, which is what keeps the raw gemm call in bounds.
-fn matmul<T: Elem>(
+pub(super) fn matmul<T: Elem>(
     dst: (&mut [T], View),
     lhs: (&[T], View),
     rhs: (&[T], View),
@@ -690,7 +691,7 @@ impl Split {
 }
 
 /// gemm's own threading, for work that is not split by image.
-fn gemm_threads() -> Parallelism {
+pub(super) fn gemm_threads() -> Parallelism {
     match rayon::current_num_threads() {
         0 | 1 => Parallelism::None,
         n => Parallelism::Rayon(n),
@@ -1277,6 +1278,7 @@ impl EqualConv2d {
             weight: (self.weight.detach() * self.scale)?,
             bias: self.bias.detach(),
             padding: self.padding,
+            winograd: None,
         })
     }
 }
@@ -1295,9 +1297,30 @@ pub struct FoldedConv2d {
     weight: Tensor,
     bias: Tensor,
     padding: usize,
+    /// Set by [`FoldedConv2d::with_winograd`].
+    winograd: Option<Winograd3x3>,
 }
 
 impl FoldedConv2d {
+    /// Precomputes the Winograd F(2x2, 3x3) weights when this is a 3x3, padding-1 conv on the
+    /// CPU, so that [`Self::conv`] can use them (see [`super::winograd`]); otherwise a no-op.
+    /// Worth it for weights that serve many calls: the transform reads the whole weight.
+    pub fn with_winograd(mut self) -> Result<Self> {
+        let is_3x3 = matches!(self.weight.dims(), &[_, _, 3, 3]) && self.padding == 1;
+        if is_3x3 && self.weight.device().is_cpu() {
+            self.winograd = Some(Winograd3x3::new(&self.weight)?);
+        }
+        Ok(self)
+    }
+
+    /// The convolution without the bias, by Winograd where it is set up and pays off.
+    pub fn conv(&self, xs: &Tensor) -> Result<Tensor> {
+        match &self.winograd {
+            Some(w) if w.accepts(xs) => w.forward(xs),
+            _ => conv2d(xs, &self.weight, self.padding),
+        }
+    }
+
     /// The effective weight, `scale * stored weight`.
     pub fn weight(&self) -> &Tensor {
         &self.weight
@@ -1314,7 +1337,8 @@ impl FoldedConv2d {
 
 impl Module for FoldedConv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        conv2d(xs, &self.weight, self.padding)?.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+        self.conv(xs)?
+            .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
     }
 }
 

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::activation::leaky_relu;
-use super::conv2d::{conv2d, FoldedConv2d};
+use super::conv2d::FoldedConv2d;
 use super::norm::{instance_norm, EPS};
 
 const SLOPE: f64 = 0.2;
@@ -32,7 +32,7 @@ pub fn instance_norm_leaky_relu(xs: &Tensor) -> Result<Tensor> {
 /// `leaky_relu(instance_norm(conv(xs)))`. The conv bias is dropped: a per-channel constant is
 /// removed exactly by the instance norm's mean subtraction, so adding it would be wasted work.
 pub fn conv2d_instance_norm_leaky_relu(xs: &Tensor, conv: &FoldedConv2d) -> Result<Tensor> {
-    instance_norm_leaky_relu(&conv2d(xs, conv.weight(), conv.padding())?)
+    instance_norm_leaky_relu(&conv.conv(xs)?)
 }
 
 struct InstanceNormLeakyRelu;

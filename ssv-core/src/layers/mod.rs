@@ -9,6 +9,7 @@ pub mod linear;
 pub mod norm;
 pub mod rotate;
 pub mod trilinear;
+pub mod winograd;
 
 pub use activation::leaky_relu;
 pub use conv2d::EqualConv2d;
