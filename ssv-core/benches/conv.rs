@@ -394,15 +394,15 @@ fn net_table(batch_one_only: bool) -> Result<()> {
     Ok(())
 }
 
-/// Per official layer, CPU seconds (all threads, schedstat) of the conv as `Auto` runs it, of
+/// Per layer (the stem excepted), CPU seconds (all threads, schedstat) of the conv as `Auto` runs it, of
 /// the direct kernel, of Winograd F(2x2, 3x3) (3x3 layers), and of one matmul of the same
 /// FLOPs: robust to a loaded host.
-fn cpu_table(batch: usize) -> Result<()> {
-    println!("\n## official V, batch {batch}: CPU ms (GFLOP per CPU s)");
+fn cpu_table(title: &str, layers: &[Layer], batch: usize) -> Result<()> {
+    println!("\n## {title}, batch {batch}: CPU ms (GFLOP per CPU s)");
     println!("| layer | conv (auto) | direct | winograd | matmul | auto/matmul | winograd/auto |");
     println!("|---|---|---|---|---|---|---|");
     let (mut tc, mut tf, mut tw, mut tm) = (0., 0., 0., 0.);
-    for l @ &(ci, co, k, p, h) in &OFFICIAL[1..] {
+    for l @ &(ci, co, k, p, h) in &layers[1..] {
         let flops = 2. * macs(l) * batch as f64;
         let x = randn(&[batch, ci, h, h])?;
         let w = randn(&[co, ci, k, k])?;
@@ -491,8 +491,10 @@ fn main() -> Result<()> {
         fused_table()?;
     }
     if run("cpu") {
-        cpu_table(1)?;
-        cpu_table(16)?;
+        cpu_table("official V", &OFFICIAL, 1)?;
+        cpu_table("official V", &OFFICIAL, 16)?;
+        cpu_table("small V", &SMALL, 1)?;
+        cpu_table("small V", &SMALL, 16)?;
     }
     if run("net") || run("net1") {
         net_table(!run("net"))?;

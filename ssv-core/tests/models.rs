@@ -121,6 +121,45 @@ fn prediction_is_batch_invariant_and_equals_training_graph_on_one_image() {
     assert!(max_abs_diff(&trained.score, &together.score) > 1e-6);
 }
 
+/// Wide enough for the frozen net to run its 8x8 block by Winograd at batch 4 (and its 4x4
+/// layer at batch 16), at a size that still builds in milliseconds.
+fn winograd_sized() -> ModelConfig {
+    let mut cfg = ModelConfig::tiny();
+    cfg.v.resolution = 16;
+    cfg.v.stem_channels = 32;
+    cfg.v.block_channels = vec![128, 256];
+    cfg.v.final_channels = 256;
+    cfg.s = None;
+    cfg
+}
+
+#[test]
+fn winograd_inference_equals_the_training_graph_and_is_batch_invariant() {
+    let cfg = winograd_sized();
+    let v = random_checkpoint(&cfg, false).viewpoint_net().unwrap();
+    let frozen = v.clone().freeze().unwrap();
+    for n in [4, 16] {
+        let batch = images(n, 16, 3);
+        let together = frozen.predict(&batch).unwrap();
+        for i in [0, n - 1] {
+            let one = batch.narrow(0, i, 1).unwrap();
+            let direct = v.forward(&one).unwrap();
+            for (a, b) in [
+                (&together.style.narrow(0, i, 1).unwrap(), &direct.style),
+                (
+                    &together.heads.elevation.log_ccss.narrow(0, i, 1).unwrap(),
+                    &direct.heads.elevation.log_ccss,
+                ),
+                (&together.score.narrow(0, i, 1).unwrap(), &direct.score),
+            ] {
+                let scale = max_abs_diff(b, &b.zeros_like().unwrap()).max(1.);
+                let err = max_abs_diff(a, b);
+                assert!(err < 1e-5 * scale, "batch {n}, image {i}: {err} (scale {scale})");
+            }
+        }
+    }
+}
+
 /// The released network restarts from a second stem at full resolution; that must equal running
 /// the remaining blocks on the half-resolution image with that stem (conv1x1 and 2x2 average
 /// pooling commute), which a differently configured net computes independently.

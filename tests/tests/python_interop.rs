@@ -375,6 +375,22 @@ fn predict_matches_the_numpy_reference_on_the_released_layout() {
     assert_predict_matches_numpy(&cfg, &random_images(3, cfg.v.resolution, 8));
 }
 
+#[test]
+fn predict_matches_the_numpy_reference_where_it_runs_winograd() {
+    // Channels wide enough for the frozen net's 8x8 block to run by Winograd at batch 4.
+    let cfg = ModelConfig {
+        preset: "wide-skip".into(),
+        v: VConfig {
+            stem_channels: 16,
+            block_channels: vec![24, 128, 256],
+            final_channels: 256,
+            ..tiny_skip_v()
+        },
+        s: None,
+    };
+    assert_predict_matches_numpy(&cfg, &random_images(4, cfg.v.resolution, 9));
+}
+
 // ---------------------------------------------------------------------------------------------
 // The generated sections of weights-format.md
 

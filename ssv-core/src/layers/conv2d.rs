@@ -16,7 +16,7 @@
 //! penalty differentiates the input gradient once more). Other devices and dtypes use candle's
 //! built-in `conv2d`.
 
-use super::winograd::Winograd3x3;
+use super::winograd::{self, Winograd3x3};
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor, WithDType,
@@ -1303,11 +1303,15 @@ pub struct FoldedConv2d {
 
 impl FoldedConv2d {
     /// Precomputes the Winograd F(2x2, 3x3) weights when this is a 3x3, padding-1 conv on the
-    /// CPU, so that [`Self::conv`] can use them (see [`super::winograd`]); otherwise a no-op.
-    /// Worth it for weights that serve many calls: the transform reads the whole weight.
+    /// CPU with the channels for it to pay (see [`super::winograd`]), so that [`Self::conv`]
+    /// can use them; otherwise a no-op. Worth it for weights that serve many calls: the
+    /// transform reads the whole weight.
     pub fn with_winograd(mut self) -> Result<Self> {
-        let is_3x3 = matches!(self.weight.dims(), &[_, _, 3, 3]) && self.padding == 1;
-        if is_3x3 && self.weight.device().is_cpu() {
+        let suits = match self.weight.dims() {
+            &[c_out, c_in, 3, 3] => self.padding == 1 && winograd::pays_off_for(c_in, c_out),
+            _ => false,
+        };
+        if suits && self.weight.device().is_cpu() {
             self.winograd = Some(Winograd3x3::new(&self.weight)?);
         }
         Ok(self)

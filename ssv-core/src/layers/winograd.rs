@@ -35,6 +35,16 @@ const CHUNK_FLOATS: usize = 1 << 22;
 /// 4x4, 1 x 16x16 and up).
 pub const MIN_PIXELS: usize = 256;
 
+/// Whether a layer has the channels for Winograd to pay: the transforms cost O(channels) per
+/// tile against the GEMMs' O(Cin * Cout), and for few channels the scalar transforms and the
+/// narrow, memory-bound GEMMs lose. Measured (`cargo bench -p ssv-core --bench conv -- cpu`,
+/// CPU time against direct convolution): 0.58-0.73x for 256 -> 512 and 512 -> 512, 0.68-0.83x
+/// for 128 -> 256 and 256 -> 256, about 1x for 128 -> 128, 1.1-4x below that (the `small`
+/// preset's 32- and 64-channel layers).
+pub fn pays_off_for(c_in: usize, c_out: usize) -> bool {
+    c_in >= 128 && c_out >= 256
+}
+
 /// A 3x3 convolution (zero padding 1, stride 1) with its weights pre-transformed for
 /// Winograd F(2x2, 3x3). Cheap to clone.
 #[derive(Debug, Clone)]
