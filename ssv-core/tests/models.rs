@@ -154,7 +154,10 @@ fn winograd_inference_equals_the_training_graph_and_is_batch_invariant() {
             ] {
                 let scale = max_abs_diff(b, &b.zeros_like().unwrap()).max(1.);
                 let err = max_abs_diff(a, b);
-                assert!(err < 1e-5 * scale, "batch {n}, image {i}: {err} (scale {scale})");
+                assert!(
+                    err < 1e-5 * scale,
+                    "batch {n}, image {i}: {err} (scale {scale})"
+                );
             }
         }
     }

@@ -258,9 +258,11 @@ const SWEEP_FRAMES: usize = 16;
 const SWEEP_STYLES: usize = 4;
 const SAMPLES: usize = 16;
 
-/// `samples/STEP.png` (a grid from the moving average of S at fixed codes) and
+/// `samples/STEP.png` (a grid from the moving average of S at fixed codes),
 /// `sweeps/STEP-{azimuth,elevation,tilt}.gif` (one angle swept over its sampling range, the
-/// others at 0, at fixed styles: the paper's Figure 6).
+/// others at 0, at fixed styles: the paper's Figure 6) and `sweeps/STEP.png`, the same frames
+/// as one still sheet (a row per angle and style, the sweep left to right) that any image
+/// viewer shows whole.
 pub fn write_visuals(run: &Run, trainer: &Trainer) -> Result<()> {
     let step = trainer.step_count();
     let device = trainer.device();
@@ -273,8 +275,10 @@ pub fn write_visuals(run: &Run, trainer: &Trainer) -> Result<()> {
     let images = s.forward(&fixed.rotations, &fixed.styles)?;
     visuals::save_grid(&run.path(&format!("samples/{step}.png")), &images, 4)?;
     let styles = fixed.styles.narrow(0, 0, SWEEP_STYLES)?;
+    let mut sheet_rows = Vec::with_capacity(3);
     for (name, [lo, hi]) in range.named() {
         let mut frames = Vec::with_capacity(SWEEP_FRAMES);
+        let mut frame_tensors = Vec::with_capacity(SWEEP_FRAMES);
         for k in 0..SWEEP_FRAMES {
             let x = lo + (hi - lo) * k as f64 / (SWEEP_FRAMES - 1) as f64;
             let v = match name {
@@ -285,12 +289,20 @@ pub fn write_visuals(run: &Run, trainer: &Trainer) -> Result<()> {
             let rotations = sampling::rotations(&[v; SWEEP_STYLES], device)?;
             let frame: Tensor = s.forward(&rotations, &styles)?;
             frames.push(visuals::image_grid(&frame, SWEEP_STYLES)?);
+            frame_tensors.push(frame);
         }
+        // (styles, frames, 3, H, W): one sheet row per style.
+        sheet_rows.push(Tensor::stack(&frame_tensors, 1)?.flatten_to(1)?);
         visuals::save_gif(
             &run.path(&format!("sweeps/{step}-{name}.gif")),
             &frames,
             120,
         )?;
     }
+    visuals::save_grid(
+        &run.path(&format!("sweeps/{step}.png")),
+        &Tensor::cat(&sheet_rows, 0)?,
+        SWEEP_FRAMES,
+    )?;
     Ok(())
 }

@@ -111,9 +111,16 @@ fn train_resume_and_infer() {
         "sweeps/6-azimuth.gif",
         "sweeps/6-elevation.gif",
         "sweeps/6-tilt.gif",
+        "sweeps/6.png",
     ] {
         assert!(a.join(f).is_file(), "{f} missing");
     }
+    // The still sheet: 3 angles x 4 styles rows of 16 frames, 32 px with 2 px gaps.
+    let sheet = image::open(a.join("sweeps/6.png")).unwrap();
+    assert_eq!(
+        (sheet.width(), sheet.height()),
+        (16 * 32 + 15 * 2, 12 * 32 + 11 * 2)
+    );
     let metrics = losses(&a);
     assert_eq!(metrics.len(), 6);
     for (k, m) in metrics.iter().enumerate() {
