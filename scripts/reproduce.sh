@@ -2,18 +2,22 @@
 # The paper's Table 1 on our own data (synthetic heads): SSV-Full, its two ablations, a supervised
 # upper bound and a frozen-feature baseline, all with the same network and wall-time budget,
 # calibrated on 100 labeled test images and scored on the other 900 (SPEC section 6).
+# With --category car (what scripts/reproduce-cars.sh runs): SSV-Full and the supervised bound on
+# synthetic cars (full-circle azimuth), calibrated by the rotation alignment, reported by median
+# geodesic error and Acc@pi/6.
 #
-#   scripts/reproduce.sh [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K] [--jobs 1|2]
+#   scripts/reproduce.sh [--category head|car] [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K] [--jobs 1|2]
 #
-# Writes docs/results.md (the table, the commands, the wall times) and docs/results/ (the
-# SSV-Full run's sample grid, viewpoint sweeps and loss curves). With the defaults (25 minutes
-# per run, two runs at a time) about an hour on a 2-core CPU; the work folder keeps every run,
-# its log and its evaluation for inspection, and a rerun skips the steps already done.
+# Writes docs/results.md (cars: docs/results-cars.md: the table, the commands, the wall times) and
+# docs/results/ (cars: docs/results-cars/: the SSV-Full run's sample grid, viewpoint sweeps and
+# loss curves). With the defaults (25 minutes per run, two runs at a time) about an hour on a
+# 2-core CPU (cars: half an hour); the work folder keeps every run, its log and its evaluation for
+# inspection, and a rerun skips the steps already done.
 set -euo pipefail
 
 minutes=25
 preset=mini
-work=target/reproduce
+work=
 train_n=20000
 test_n=1000
 seed=0
@@ -22,16 +26,38 @@ jobs=2
 threads=1
 while [[ $# -gt 0 ]]; do
     case "$1" in
+        --category) category=$2; shift 2 ;;
         --minutes) minutes=$2; shift 2 ;;
         --preset) preset=$2; shift 2 ;;
         --work) work=$2; shift 2 ;;
         --train-n) train_n=$2; shift 2 ;;
         --seed) seed=$2; shift 2 ;;
         --jobs) jobs=$2; threads=$((jobs >= 2 ? 1 : 2)); shift 2 ;;
-        -h|--help) sed -n 2,12p "$0"; exit 0 ;;
+        -h|--help) sed -n 2,16p "$0"; exit 0 ;;
         *) echo "unknown argument: $1" >&2; exit 2 ;;
     esac
 done
+case "$category" in
+    head)
+        work=${work:-target/reproduce}
+        methods=(full no-imc no-imc-sym supervised)
+        calibration=linear
+        report=results
+        # S samples viewpoints from the collection's ranges (azimuth +-80, elevation +-40, tilt
+        # +-30 degrees), as the paper's released command does for faces with its own ranges.
+        ranges='"azimuth": [-1.396, 1.396], "elevation": [-0.698, 0.698], "tilt": [-0.524, 0.524]'
+        ;;
+    car)
+        work=${work:-target/reproduce-cars}
+        methods=(full supervised)
+        calibration=rotation
+        report=results-cars
+        # Full-circle azimuth, elevation from 35 degrees above to 5 below (negative is above in
+        # SPEC's y-down convention; see docs/synthetic-data.md), tilt +-10 degrees.
+        ranges='"azimuth": [-3.14159, 3.14159], "elevation": [-0.611, 0.087], "tilt": [-0.175, 0.175]'
+        ;;
+    *) echo "--category must be head or car, got $category" >&2; exit 2 ;;
+esac
 
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -59,11 +85,9 @@ if [[ ! -f $work/test/labels.csv ]]; then
     run "$bin/ssv-train" synth --category $category --n "$test_n" --size 64 --seed $((seed + 2)) --out "$work/test"
 fi
 
-# S samples viewpoints from the collection's ranges (azimuth +-80, elevation +-40, tilt +-30
-# degrees), as the paper's released command does for faces with its own ranges.
 # The gradient penalty runs on every 4th V step with 4x its weight (lazy regularisation, as in
 # StyleGAN2): a quarter of its cost, a fifth more steps within the budget.
-sampling='"sampling": {"azimuth": [-1.396, 1.396], "elevation": [-0.698, 0.698], "tilt": [-0.524, 0.524]}, "gradient_penalty_every": 4'
+sampling="\"sampling\": {$ranges}, \"gradient_penalty_every\": 4"
 mkdir -p "$work/configs"
 echo "{$sampling}" > "$work/configs/full.json"
 echo "{$sampling, \"losses\": {\"imc\": false}}" > "$work/configs/no-imc.json"
@@ -104,33 +128,47 @@ pair() {
 train_full() { train_ssv full; }
 train_no_imc() { train_ssv no-imc; }
 train_no_imc_sym() { train_ssv no-imc-sym; }
-pair train_full train_no_imc
-pair train_no_imc_sym train_supervised
+if [[ $category == head ]]; then
+    pair train_full train_no_imc
+    pair train_no_imc_sym train_supervised
+else
+    pair train_full train_supervised
+fi
 
 mkdir -p "$work/eval"
-for name in full no-imc no-imc-sym supervised; do
+for name in "${methods[@]}"; do
     run "$bin/ssv-train" calibrate --model "$work/runs/$name/v-latest.safetensors" \
-        --labeled "$work/test" --n 100 --seed "$seed" --method linear \
+        --labeled "$work/test" --n 100 --seed "$seed" --method "$calibration" \
         --out "$work/runs/$name/v-cal.safetensors"
     "$bin/ssv-train" eval --model "$work/runs/$name/v-cal.safetensors" --labeled "$work/test" \
         --json > "$work/eval/$name.json"
     echo "eval $name: $(cat "$work/eval/$name.json")" >&2
 done
 
-# 5. Baseline: a linear regressor on frozen features of an untrained V, fitted on the same 100.
-"$bin/ssv-train" baseline --preset "$preset" --init-seed "$seed" --labeled "$work/test" \
-    --n 100 --seed "$seed" --json > "$work/eval/baseline.json"
-echo "baseline: $(cat "$work/eval/baseline.json")" >&2
+# 5. Baseline: a linear regressor on frozen features of an untrained V, fitted on the same 100
+# (per-angle regression has no meaning for a full-circle azimuth, so heads only).
+if [[ $category == head ]]; then
+    methods+=(baseline)
+    "$bin/ssv-train" baseline --preset "$preset" --init-seed "$seed" --labeled "$work/test" \
+        --n 100 --seed "$seed" --json > "$work/eval/baseline.json"
+    echo "baseline: $(cat "$work/eval/baseline.json")" >&2
+fi
 
 # 6. The report.
-mkdir -p docs/results
+images=docs/$report
+mkdir -p "$images"
 full=$work/runs/full
-last_sample=$(ls "$full/samples"/*.png | sort -V | tail -1)
-cp "$last_sample" docs/results/samples.png
+last() { ls "$full/$1"/$2 2>/dev/null | sort -V | tail -1; }
+cp "$(last samples '*.png')" "$images/samples.png"
 for angle in azimuth elevation tilt; do
-    cp "$(ls "$full/sweeps"/*-$angle.gif | sort -V | tail -1)" "docs/results/sweep-$angle.gif"
+    cp "$(last sweeps "*-$angle.gif")" "$images/sweep-$angle.gif"
 done
-cp "$full/loss.png" docs/results/loss.png
+sheet=$(last sweeps '[0-9]*[0-9].png')
+if [[ -n $sheet ]]; then cp "$sheet" "$images/sweeps.png"; fi
+cp "$full/loss.png" "$images/loss.png"
+methods_csv=$(IFS=,; echo "${methods[*]}")
 python3 scripts/python/results_table.py --work "$work" --minutes "$minutes" --preset "$preset" \
-    --category "$category" > docs/results.md
-echo "wrote docs/results.md" >&2
+    --category "$category" --methods "$methods_csv" --calibration "$calibration" \
+    --script "scripts/reproduce$([[ $category == car ]] && echo -cars).sh" --images "$report" \
+    > "docs/$report.md"
+echo "wrote docs/$report.md" >&2

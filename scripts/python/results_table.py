@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Writes docs/results.md from the outputs of scripts/reproduce.sh (standard library only)."""
+"""Writes docs/results.md (or docs/results-cars.md) from the outputs of scripts/reproduce.sh
+(or scripts/reproduce-cars.sh); standard library only."""
 
 import argparse
 import csv
@@ -52,28 +53,43 @@ def main() -> None:
     parser.add_argument("--minutes", required=True)
     parser.add_argument("--preset", required=True)
     parser.add_argument("--category", required=True)
+    parser.add_argument("--methods", default=",".join(k for k, _ in ROWS),
+                        help="comma-separated rows to report, from: " + ", ".join(k for k, _ in ROWS))
+    parser.add_argument("--calibration", default="linear", choices=["linear", "rotation"])
+    parser.add_argument("--script", default="scripts/reproduce.sh")
+    parser.add_argument("--images", default="results", help="image folder, relative to docs/")
     args = parser.parse_args()
     work = args.work
+    methods = args.methods.split(",")
+    images = args.images
 
     out = []
     out.append(f"# Reproduction: the paper's Table 1 on synthetic {args.category}s\n")
+    calibration = {
+        "linear": "the per-angle linear map of SPEC section 6",
+        "rotation": "the rotation alignment of SPEC section 6 (azimuth covers the full circle)",
+    }[args.calibration]
     out.append(
-        "Written by `scripts/reproduce.sh` (numbers are measured, not edited). Every method "
+        f"Written by `{args.script}` (numbers are measured, not edited). Every method "
         f"uses the `{args.preset}` preset's V; each trained method had {args.minutes} minutes "
-        "of wall time on this machine. Calibration: the per-angle linear map of SPEC section 6, "
+        f"of wall time on this machine. Calibration: {calibration}, "
         "fitted on 100 randomly chosen test images; the scores are over the other test images.\n"
     )
     out.append("| Method | Azimuth | Elevation | Tilt | MAE | median geodesic | Acc@pi/6 | n | steps |")
     out.append("|---|---|---|---|---|---|---|---|---|")
-    try:
-        m = mean_predictor(work)["mae_deg"]
-        out.append(
-            f"| Mean angle of the 100 calibration images (reference) | {m['azimuth']:.1f} "
-            f"| {m['elevation']:.1f} | {m['tilt']:.1f} | **{m['mean']:.1f}** | - | - | 900 | - |"
-        )
-    except (OSError, KeyError, ValueError) as e:
-        out.append(f"| Mean angle (could not compute: {e}) | - | - | - | - | - | - | - | - |")
+    if args.calibration == "linear":
+        # The mean angle is a meaningful reference only where angles do not wrap around.
+        try:
+            m = mean_predictor(work)["mae_deg"]
+            out.append(
+                f"| Mean angle of the 100 calibration images (reference) | {m['azimuth']:.1f} "
+                f"| {m['elevation']:.1f} | {m['tilt']:.1f} | **{m['mean']:.1f}** | - | - | 900 | - |"
+            )
+        except (OSError, KeyError, ValueError) as e:
+            out.append(f"| Mean angle (could not compute: {e}) | - | - | - | - | - | - | - | - |")
     for key, label in ROWS:
+        if key not in methods:
+            continue
         path = work / "eval" / f"{key}.json"
         if not path.exists():
             out.append(f"| {label} | - | - | - | - | - | - | - | - |")
@@ -90,10 +106,11 @@ def main() -> None:
 
     out.append("## SSV-Full run\n")
     out.append("Samples of the moving-average S at the end of the run, and sweeps of one angle at a fixed style:\n")
-    out.append("![samples](results/samples.png)\n")
-    out.append("![azimuth](results/sweep-azimuth.gif) ![elevation](results/sweep-elevation.gif) "
-               "![tilt](results/sweep-tilt.gif)\n")
-    out.append("![losses](results/loss.png)\n")
+    out.append(f"![samples]({images}/samples.png)\n")
+    out.append(f"![azimuth]({images}/sweep-azimuth.gif) ![elevation]({images}/sweep-elevation.gif) "
+               f"![tilt]({images}/sweep-tilt.gif)\n")
+    out.append(f"All three sweeps as one sheet (a row per angle and style):\n\n![sweeps]({images}/sweeps.png)\n")
+    out.append(f"![losses]({images}/loss.png)\n")
 
     out.append("## Commands and wall times\n")
     out.append("| command | wall s |")
