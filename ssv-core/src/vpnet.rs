@@ -36,9 +36,10 @@ pub struct VOutput {
     pub heads: ViewpointHeads,
 }
 
-/// IN -> LReLU, the pair that follows every backbone conv but the last.
+/// IN -> LReLU, the pair that follows every backbone conv but the last: one fused op with a
+/// fused backward on the CPU (see `layers::fused`).
 fn norm_act(xs: &Tensor) -> Result<Tensor> {
-    leaky_relu(&norm::instance_norm(xs)?)
+    fused::instance_norm_leaky_relu(xs)
 }
 
 /// [conv3x3 -> IN -> LReLU] x 2 (the x0.5 downsample is applied by the caller).

@@ -7,6 +7,7 @@
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
+use ssv_core::layers::fused;
 use ssv_core::viewpoint::{viewpoint_loss, ViewpointTargets};
 use ssv_core::{VOutput, ViewpointNet};
 
@@ -82,7 +83,8 @@ pub fn gradient_penalty(
 }
 
 /// `loss.backward()` whose gradients keep their own graph, so that they can be differentiated
-/// again (the penalty's `grad_x c`).
+/// again (the penalty's `grad_x c`); V's fused instance norm + leaky ReLU builds its gradient
+/// from composed ops here ([`fused::with_differentiable_gradients`]).
 ///
 /// candle reads `CANDLE_GRAD_DO_NOT_DETACH` once per thread, at that thread's first backward.
 /// This backward runs on a fresh thread, which reads it here: with it set (the binary and the
@@ -91,7 +93,7 @@ pub fn gradient_penalty(
 /// [`detach_backward_on_this_thread`]).
 pub fn differentiable_backward(loss: &Tensor) -> Result<GradStore> {
     std::thread::scope(|s| {
-        s.spawn(|| loss.backward())
+        s.spawn(|| fused::with_differentiable_gradients(|| loss.backward()))
             .join()
             .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
     })
