@@ -11,7 +11,8 @@ use ssv_train::losses;
 
 const CPU: Device = Device::Cpu;
 
-/// Every weight gradient of the penalty, and whether the gradients can be differentiated again.
+/// Every weight gradient of the penalty, and whether the gradients kept their graph (were not
+/// detached by the backward pass that computed them).
 fn penalty_gradients(vars: &VarMap, v: &ViewpointNet) -> (BTreeMap<String, Vec<f64>>, bool) {
     let real = Tensor::ones((2, 3, 32, 32), DType::F64, &CPU).unwrap();
     let fake = (Tensor::arange(0f64, (2 * 3 * 32 * 32) as f64, &CPU).unwrap() * 1e-4)
@@ -27,15 +28,14 @@ fn penalty_gradients(vars: &VarMap, v: &ViewpointNet) -> (BTreeMap<String, Vec<f
         .unwrap();
     let data = vars.data().lock().unwrap();
     let mut out = BTreeMap::new();
-    let mut differentiable = false;
+    let mut keeps_graph = false;
     for (name, var) in data.iter() {
         if let Some(g) = grads.get(var.as_tensor()) {
-            let again = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-            differentiable |= again.get(var.as_tensor()).is_some();
+            keeps_graph |= g.track_op();
             out.insert(name.clone(), g.flatten_all().unwrap().to_vec1().unwrap());
         }
     }
-    (out, differentiable)
+    (out, keeps_graph)
 }
 
 #[test]
@@ -50,12 +50,12 @@ fn penalty_gradients_do_not_depend_on_whether_the_callers_backward_detaches() {
         VarBuilder::from_varmap(&vars, DType::F64, &CPU),
     )
     .unwrap();
-    let (detached, d_differentiable) = penalty_gradients(&vars, &v);
+    let (detached, d_graph) = penalty_gradients(&vars, &v);
     // A fresh thread reads the variable set: every backward there keeps its graph.
-    let (reference, r_differentiable) =
+    let (reference, r_graph) =
         std::thread::scope(|s| s.spawn(|| penalty_gradients(&vars, &v)).join().unwrap());
-    assert!(!d_differentiable, "this thread's backward did not detach");
-    assert!(r_differentiable, "the reference thread's backward detached");
+    assert!(!d_graph, "this thread's backward did not detach");
+    assert!(r_graph, "the reference thread's backward detached");
     assert_eq!(
         detached.keys().collect::<Vec<_>>(),
         reference.keys().collect::<Vec<_>>()

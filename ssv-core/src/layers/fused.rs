@@ -148,7 +148,12 @@ impl CustomOp2 for InstanceNormLeakyReluGrad {
             bail!("{}: inputs must be contiguous", self.name())
         };
         if l1.dims() != l2.dims() {
-            bail!("{}: shapes {:?} and {:?}", self.name(), l1.dims(), l2.dims())
+            bail!(
+                "{}: shapes {:?} and {:?}",
+                self.name(),
+                l1.dims(),
+                l2.dims()
+            )
         }
         let plane = l1.dims()[2..].iter().product::<usize>();
         let out = match (s1, s2) {
@@ -192,7 +197,10 @@ fn plane_stats<T: Elem>(x: &[T]) -> (T, T) {
     let n = x.len() as f64;
     let shift = sum / n;
     let var = (sq / n - shift * shift).max(0.);
-    (T::from_f64(pivot + shift), T::from_f64(1. / (var + EPS).sqrt()))
+    (
+        T::from_f64(pivot + shift),
+        T::from_f64(1. / (var + EPS).sqrt()),
+    )
 }
 
 /// `dx = (g' - mean(g') - x^ mean(g' x^)) / std` for one plane (see [`composed_backward`]).
@@ -211,13 +219,7 @@ fn backward_plane<T: Elem>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>]) {
 const LANES: usize = 16;
 
 #[inline(always)]
-fn backward_apply<T: WithDType>(
-    x: &[T],
-    g: &[T],
-    dx: &mut [MaybeUninit<T>],
-    mean: T,
-    inv_std: T,
-) {
+fn backward_apply<T: WithDType>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
     let (zero, slope) = (T::from_f64(0.), T::from_f64(SLOPE));
     let gated = |x: T, g: T| {
         let v = (x - mean) * inv_std;
@@ -249,13 +251,7 @@ fn backward_apply<T: WithDType>(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn backward_avx512<T: WithDType>(
-    x: &[T],
-    g: &[T],
-    dx: &mut [MaybeUninit<T>],
-    mean: T,
-    inv_std: T,
-) {
+fn backward_avx512<T: WithDType>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
     backward_apply(x, g, dx, mean, inv_std)
 }
 
@@ -441,7 +437,12 @@ mod tests {
         let (x0, c) = (values(n, 11), tensor(&values(n, 12), &shape));
         let x = Var::from_tensor(&tensor(&x0, &shape)).unwrap();
         let got = flat(&weighted_grad(instance_norm_leaky_relu, &x, &c));
-        assert_close(&got, &flat(&weighted_grad(composed, &x, &c)), 1e-10, "composed");
+        assert_close(
+            &got,
+            &flat(&weighted_grad(composed, &x, &c)),
+            1e-10,
+            "composed",
+        );
         let f = |v: &[f64]| {
             let y = naive(v, 35);
             y.iter().zip(flat(&c)).map(|(y, c)| y * c).sum::<f64>()
