@@ -63,8 +63,8 @@ impl<C: Module> StyledBlock<C> {
             Some(conv) => xs.apply(conv)?,
             None => xs.clone(),
         };
-        let xs = leaky_relu(&self.adain1.forward(&xs, w)?)?;
-        leaky_relu(&self.adain2.forward(&xs.apply(&self.conv2)?, w)?)
+        let xs = self.adain1.forward_leaky_relu(&xs, w)?;
+        self.adain2.forward_leaky_relu(&xs.apply(&self.conv2)?, w)
     }
 }
 

@@ -9,7 +9,8 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{
-    bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType, D,
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+    WithDType, D,
 };
 use rayon::prelude::*;
 use std::cell::Cell;
@@ -67,6 +68,41 @@ pub fn conv2d_instance_norm_leaky_relu(xs: &Tensor, conv: &FoldedConv2d) -> Resu
     instance_norm_leaky_relu(&conv.conv(xs)?)
 }
 
+/// AdaIN then leaky ReLU 0.2: `leaky_relu(gamma * instance_norm(xs) + beta)` with `gamma`,
+/// `beta` (B, C), one per (b, c) plane of `xs` (B, C, spatial...). Differentiable in all three
+/// (see the module docs for how the gradients are computed).
+pub fn adain_leaky_relu(xs: &Tensor, gamma: &Tensor, beta: &Tensor) -> Result<Tensor> {
+    let (b, c) = (xs.dim(0)?, xs.dim(1)?);
+    if xs.rank() < 3 || gamma.dims() != [b, c] || beta.dims() != [b, c] {
+        bail!(
+            "adain_leaky_relu: expected (B, C, spatial...) with (B, C) gamma and beta, got {:?}, {:?}, {:?}",
+            xs.dims(),
+            gamma.dims(),
+            beta.dims()
+        )
+    }
+    let fusable = |t: &Tensor| t.device().is_cpu() && t.dtype() == xs.dtype();
+    if fusable(xs)
+        && fusable(gamma)
+        && fusable(beta)
+        && matches!(xs.dtype(), DType::F32 | DType::F64)
+    {
+        xs.contiguous()?
+            .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, AdaInLeakyRelu)
+    } else {
+        composed_adain_leaky_relu(xs, gamma, beta)
+    }
+}
+
+fn composed_adain_leaky_relu(xs: &Tensor, gamma: &Tensor, beta: &Tensor) -> Result<Tensor> {
+    let (b, c) = (xs.dim(0)?, xs.dim(1)?);
+    let x_hat = instance_norm(xs)?.reshape((b, c, ()))?;
+    let z = x_hat
+        .broadcast_mul(&gamma.unsqueeze(2)?)?
+        .broadcast_add(&beta.unsqueeze(2)?)?;
+    leaky_relu(&z)?.reshape(xs.shape())
+}
+
 /// The gradient of [`instance_norm_leaky_relu`] at `xs` for the output gradient `grad`, as
 /// differentiable composed ops: with `x^ = (x - mean) / std` and `g' = grad * lrelu'(x^)`,
 /// `dx = (g' - mean(g') - x^ mean(g' x^)) / std` per plane.
@@ -107,12 +143,12 @@ impl CustomOp1 for InstanceNormLeakyRelu {
         let plane = layout.dims()[2..].iter().product::<usize>();
         // One hand-over to the thread pool for the whole op (see conv2d's `ConvOp::run`).
         let out = match storage {
-            CpuStorage::F32(x) => {
-                CpuStorage::F32(rayon::scope(|_| normalize_planes(&x[start..end], plane)))
-            }
-            CpuStorage::F64(x) => {
-                CpuStorage::F64(rayon::scope(|_| normalize_planes(&x[start..end], plane)))
-            }
+            CpuStorage::F32(x) => CpuStorage::F32(rayon::scope(|_| {
+                normalize_planes(&x[start..end], plane, &Affines::Identity)
+            })),
+            CpuStorage::F64(x) => CpuStorage::F64(rayon::scope(|_| {
+                normalize_planes(&x[start..end], plane, &Affines::Identity)
+            })),
             _ => bail!("{}: f32 or f64 expected", self.name()),
         };
         Ok((out, layout.shape().clone()))
@@ -125,6 +161,176 @@ impl CustomOp1 for InstanceNormLeakyRelu {
             arg.apply_op2(&grad.contiguous()?, InstanceNormLeakyReluGrad)
                 .map(Some)
         }
+    }
+}
+
+struct AdaInLeakyRelu;
+
+impl CustomOp3 for AdaInLeakyRelu {
+    fn name(&self) -> &'static str {
+        "ssv-adain-leaky-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let offsets = [l1, l2, l3].map(|l| l.contiguous_offsets());
+        let [Some((x0, x1)), Some((g0, g1)), Some((b0, b1))] = offsets else {
+            bail!("{}: inputs must be contiguous", self.name())
+        };
+        let plane = l1.dims()[2..].iter().product::<usize>();
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => {
+                let affines = Affines::PerPlane {
+                    gamma: &g[g0..g1],
+                    beta: &b[b0..b1],
+                };
+                CpuStorage::F32(rayon::scope(|_| {
+                    normalize_planes(&x[x0..x1], plane, &affines)
+                }))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => {
+                let affines = Affines::PerPlane {
+                    gamma: &g[g0..g1],
+                    beta: &b[b0..b1],
+                };
+                CpuStorage::F64(rayon::scope(|_| {
+                    normalize_planes(&x[x0..x1], plane, &affines)
+                }))
+            }
+            _ => bail!("{}: f32 or f64 operands of one dtype expected", self.name()),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if differentiable_gradients() {
+            let grads = composed_adain_grads(x, gamma, beta, grad)?;
+            return Ok((Some(grads.0), Some(grads.1), Some(grads.2)));
+        }
+        let packed = Tensor::stack(&[gamma, beta], 2)?;
+        let dx_and_sums = x.apply_op3(
+            &grad.contiguous()?,
+            &packed.contiguous()?,
+            AdaInLeakyReluGrad,
+        )?;
+        // The grad kernel returns dx followed by the (B, C, 2) sums (beta's and gamma's
+        // gradients), flattened, to need one pass over the map for all three.
+        let n = x.elem_count();
+        let dx = dx_and_sums.narrow(0, 0, n)?.reshape(x.shape())?;
+        let sums =
+            dx_and_sums
+                .narrow(0, n, 2 * gamma.elem_count())?
+                .reshape((x.dim(0)?, x.dim(1)?, 2))?;
+        let d_beta = sums.narrow(2, 0, 1)?.squeeze(2)?;
+        let d_gamma = sums.narrow(2, 1, 1)?.squeeze(2)?;
+        Ok((Some(dx), Some(d_gamma), Some(d_beta)))
+    }
+}
+
+/// The gradients of [`adain_leaky_relu`] with respect to `(x, gamma, beta)` for the output
+/// gradient `grad`, as differentiable composed ops: with `x^` the normalised map, `z = gamma x^ +
+/// beta` and `g' = grad * lrelu'(z)`: `d beta = sum(g')`, `d gamma = sum(g' x^)` and `dx =
+/// gamma (g' - mean(g') - x^ mean(g' x^)) / std` per plane.
+fn composed_adain_grads(
+    xs: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (b, c) = (xs.dim(0)?, xs.dim(1)?);
+    let flat = xs.reshape((b, c, ()))?;
+    let centered = flat.broadcast_sub(&flat.mean_keepdim(D::Minus1)?)?;
+    let inv_std = (centered.sqr()?.mean_keepdim(D::Minus1)? + EPS)?
+        .sqrt()?
+        .recip()?;
+    let x_hat = centered.broadcast_mul(&inv_std)?;
+    let (gamma, beta) = (gamma.unsqueeze(2)?, beta.unsqueeze(2)?);
+    let z = x_hat.broadcast_mul(&gamma)?.broadcast_add(&beta)?;
+    let slope = z
+        .ge(0f64)?
+        .to_dtype(xs.dtype())?
+        .affine(1. - SLOPE, SLOPE)?
+        .detach();
+    let g = grad.reshape((b, c, ()))?.mul(&slope)?;
+    let d_beta = g.sum(D::Minus1)?;
+    let d_gamma = g.mul(&x_hat)?.sum(D::Minus1)?;
+    let mean_g = g.mean_keepdim(D::Minus1)?;
+    let mean_gx = g.mul(&x_hat)?.mean_keepdim(D::Minus1)?;
+    let dx = g
+        .broadcast_sub(&mean_g)?
+        .sub(&x_hat.broadcast_mul(&mean_gx)?)?
+        .broadcast_mul(&inv_std.mul(&gamma)?)?
+        .reshape(xs.shape())?;
+    Ok((dx, d_gamma, d_beta))
+}
+
+/// `(x, grad, [gamma, beta] (B, C, 2)) -> [dx.., (sum(g'), sum(g' x^)) per plane]` of
+/// [`AdaInLeakyRelu`], flattened; not differentiable.
+struct AdaInLeakyReluGrad;
+
+impl CustomOp3 for AdaInLeakyReluGrad {
+    fn name(&self) -> &'static str {
+        "ssv-adain-leaky-relu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let offsets = [l1, l2, l3].map(|l| l.contiguous_offsets());
+        let [Some((x0, x1)), Some((g0, g1)), Some((p0, p1))] = offsets else {
+            bail!("{}: inputs must be contiguous", self.name())
+        };
+        if l1.dims() != l2.dims() {
+            bail!(
+                "{}: shapes {:?} and {:?}",
+                self.name(),
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let plane = l1.dims()[2..].iter().product::<usize>();
+        fn run<T: Elem>(x: &[T], g: &[T], packed: &[T], plane: usize) -> Vec<T> {
+            let (gamma, beta): (Vec<T>, Vec<T>) =
+                packed.chunks_exact(2).map(|p| (p[0], p[1])).unzip();
+            let affines = Affines::PerPlane {
+                gamma: &gamma,
+                beta: &beta,
+            };
+            let (mut dx, sums) = rayon::scope(|_| backward_planes(x, g, plane, &affines));
+            dx.extend(sums.into_iter().flat_map(|(s1, s2)| [s1, s2]));
+            dx
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(p)) => {
+                CpuStorage::F32(run(&x[x0..x1], &g[g0..g1], &p[p0..p1], plane))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(p)) => {
+                CpuStorage::F64(run(&x[x0..x1], &g[g0..g1], &p[p0..p1], plane))
+            }
+            _ => bail!("{}: f32 or f64 operands of one dtype expected", self.name()),
+        };
+        let len = l1.shape().elem_count() + l3.shape().elem_count();
+        Ok((out, Shape::from(len)))
     }
 }
 
@@ -158,10 +364,10 @@ impl CustomOp2 for InstanceNormLeakyReluGrad {
         let plane = l1.dims()[2..].iter().product::<usize>();
         let out = match (s1, s2) {
             (CpuStorage::F32(x), CpuStorage::F32(g)) => CpuStorage::F32(rayon::scope(|_| {
-                backward_planes(&x[a0..a1], &g[b0..b1], plane)
+                backward_planes(&x[a0..a1], &g[b0..b1], plane, &Affines::Identity).0
             })),
             (CpuStorage::F64(x), CpuStorage::F64(g)) => CpuStorage::F64(rayon::scope(|_| {
-                backward_planes(&x[a0..a1], &g[b0..b1], plane)
+                backward_planes(&x[a0..a1], &g[b0..b1], plane, &Affines::Identity).0
             })),
             _ => bail!(
                 "{}: f32 or f64 of one dtype expected, got {:?} and {:?}",
@@ -174,18 +380,46 @@ impl CustomOp2 for InstanceNormLeakyReluGrad {
     }
 }
 
-fn backward_planes<T: Elem>(x: &[T], g: &[T], plane: usize) -> Vec<T> {
+/// The per-plane affine map applied after normalising: none (instance norm), or AdaIN's
+/// `gamma * x^ + beta` with one (gamma, beta) per (b, c) plane.
+enum Affines<'a, T> {
+    Identity,
+    PerPlane { gamma: &'a [T], beta: &'a [T] },
+}
+
+impl<T: WithDType> Affines<'_, T> {
+    fn of(&self, plane: usize) -> (T, T) {
+        match self {
+            Affines::Identity => (T::from_f64(1.), T::from_f64(0.)),
+            Affines::PerPlane { gamma, beta } => (gamma[plane], beta[plane]),
+        }
+    }
+}
+
+/// `dx` of every plane, and per plane `(sum(g'), sum(g' x^))` with `g' = grad * lrelu'(z)`:
+/// the gradients of AdaIN's beta and gamma.
+fn backward_planes<T: Elem>(
+    x: &[T],
+    g: &[T],
+    plane: usize,
+    affines: &Affines<T>,
+) -> (Vec<T>, Vec<(T, T)>) {
     let mut dx = Vec::with_capacity(x.len());
+    let mut sums = vec![(T::zero(), T::zero()); x.len().checked_div(plane).unwrap_or(0)];
     if let Some(grain) = 4096usize.checked_div(plane) {
         dx.spare_capacity_mut()[..x.len()]
             .par_chunks_mut(plane)
             .zip(x.par_chunks(plane).zip(g.par_chunks(plane)))
+            .zip(sums.par_iter_mut())
+            .enumerate()
             .with_min_len(grain.max(1))
-            .for_each(|(dx, (x, g))| backward_plane(x, g, dx));
+            .for_each(|(i, ((dx, (x, g)), sums))| {
+                *sums = backward_plane(x, g, dx, affines.of(i));
+            });
     }
     // SAFETY: as in `normalize_planes`: `backward_plane` writes every output of its plane.
     unsafe { dx.set_len(x.len()) };
-    dx
+    (dx, sums)
 }
 
 /// The statistics [`normalize_plane`] normalises one plane with: `(mean, 1 / std)`.
@@ -203,15 +437,16 @@ fn plane_stats<T: Elem>(x: &[T]) -> (T, T) {
     )
 }
 
-/// `dx = (g' - mean(g') - x^ mean(g' x^)) / std` for one plane (see [`composed_backward`]).
-fn backward_plane<T: Elem>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>]) {
-    let (mean, inv_std) = plane_stats(x);
+/// `dx = gamma (g' - mean(g') - x^ mean(g' x^)) / std` for one plane (see
+/// [`composed_backward`]); returns `(sum(g'), sum(g' x^))`.
+fn backward_plane<T: Elem>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>], affine: (T, T)) -> (T, T) {
+    let stats = plane_stats(x);
     #[cfg(target_arch = "x86_64")]
     if is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has the feature `backward_avx512` is compiled for.
-        return unsafe { backward_avx512(x, g, dx, mean, inv_std) };
+        return unsafe { backward_avx512(x, g, dx, stats, affine) };
     }
-    backward_apply(x, g, dx, mean, inv_std)
+    backward_apply(x, g, dx, stats, affine)
 }
 
 /// Lanes of independent partial sums, so that the compiler can vectorise the reductions
@@ -219,11 +454,24 @@ fn backward_plane<T: Elem>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>]) {
 const LANES: usize = 16;
 
 #[inline(always)]
-fn backward_apply<T: WithDType>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
+fn backward_apply<T: WithDType>(
+    x: &[T],
+    g: &[T],
+    dx: &mut [MaybeUninit<T>],
+    (mean, inv_std): (T, T),
+    (gamma, beta): (T, T),
+) -> (T, T) {
     let (zero, slope) = (T::from_f64(0.), T::from_f64(SLOPE));
     let gated = |x: T, g: T| {
         let v = (x - mean) * inv_std;
-        (v, if v < zero { g * slope } else { g })
+        (
+            v,
+            if gamma * v + beta < zero {
+                g * slope
+            } else {
+                g
+            },
+        )
     };
     let (mut s1, mut s2) = ([zero; LANES], [zero; LANES]);
     let (xc, xt) = x.as_chunks::<LANES>();
@@ -242,28 +490,37 @@ fn backward_apply<T: WithDType>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>], mea
     }
     let n = T::from_f64(x.len() as f64);
     let sum = |s: [T; LANES]| s.into_iter().fold(zero, |a, b| a + b);
-    let (m1, m2) = (sum(s1) / n, sum(s2) / n);
+    let (s1, s2) = (sum(s1), sum(s2));
+    let (m1, m2, scale) = (s1 / n, s2 / n, gamma * inv_std);
     for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(g) {
         let (v, gz) = gated(x, g);
-        dx.write((gz - m1 - v * m2) * inv_std);
+        dx.write((gz - m1 - v * m2) * scale);
     }
+    (s1, s2)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn backward_avx512<T: WithDType>(x: &[T], g: &[T], dx: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
-    backward_apply(x, g, dx, mean, inv_std)
+fn backward_avx512<T: WithDType>(
+    x: &[T],
+    g: &[T],
+    dx: &mut [MaybeUninit<T>],
+    stats: (T, T),
+    affine: (T, T),
+) -> (T, T) {
+    backward_apply(x, g, dx, stats, affine)
 }
 
-fn normalize_planes<T: Elem>(x: &[T], plane: usize) -> Vec<T> {
+fn normalize_planes<T: Elem>(x: &[T], plane: usize, affines: &Affines<T>) -> Vec<T> {
     let mut y = Vec::with_capacity(x.len());
     // Small planes (the 4x4 and 8x8 stages) are grouped so a task is worth scheduling.
     if let Some(grain) = 4096usize.checked_div(plane) {
         y.spare_capacity_mut()[..x.len()]
             .par_chunks_mut(plane)
             .zip(x.par_chunks(plane))
+            .enumerate()
             .with_min_len(grain.max(1))
-            .for_each(|(y, x)| normalize_plane(x, y));
+            .for_each(|(i, (y, x))| normalize_plane(x, y, affines.of(i)));
     }
     // SAFETY: `x` is a whole number of planes (B * C of them; none when a dimension is 0) and
     // `normalize_plane` writes every output of its plane.
@@ -271,23 +528,30 @@ fn normalize_planes<T: Elem>(x: &[T], plane: usize) -> Vec<T> {
     y
 }
 
-/// Normalises one (b, c) plane and applies the leaky ReLU, writing all of `y`.
-fn normalize_plane<T: Elem>(x: &[T], y: &mut [MaybeUninit<T>]) {
-    let (mean, inv_std) = plane_stats(x);
+/// Normalises one (b, c) plane, applies its affine map and the leaky ReLU, writing all of `y`.
+fn normalize_plane<T: Elem>(x: &[T], y: &mut [MaybeUninit<T>], affine: (T, T)) {
+    let stats = plane_stats(x);
     #[cfg(target_arch = "x86_64")]
     if is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has the feature `apply_avx512` is compiled for.
-        return unsafe { apply_avx512(x, y, mean, inv_std) };
+        return unsafe { apply_avx512(x, y, stats, affine) };
     }
-    apply(x, y, mean, inv_std)
+    apply(x, y, stats, affine)
 }
 
-/// `y = leaky_relu((x - mean) * inv_std)`; a map, which the compiler vectorises by itself.
+/// `y = leaky_relu(gamma (x - mean) inv_std + beta)`; a map, which the compiler vectorises by
+/// itself.
 #[inline(always)]
-fn apply<T: WithDType>(x: &[T], y: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
+fn apply<T: WithDType>(
+    x: &[T],
+    y: &mut [MaybeUninit<T>],
+    (mean, inv_std): (T, T),
+    (gamma, beta): (T, T),
+) {
     let (zero, slope) = (T::from_f64(0.), T::from_f64(SLOPE));
+    let scale = gamma * inv_std;
     for (y, &x) in y.iter_mut().zip(x) {
-        let v = (x - mean) * inv_std;
+        let v = (x - mean) * scale + beta;
         y.write(if v < zero { v * slope } else { v });
     }
 }
@@ -295,8 +559,8 @@ fn apply<T: WithDType>(x: &[T], y: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
 /// [`apply`] compiled for AVX-512: the crate is built for baseline x86-64 (SSE2).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn apply_avx512<T: WithDType>(x: &[T], y: &mut [MaybeUninit<T>], mean: T, inv_std: T) {
-    apply(x, y, mean, inv_std)
+fn apply_avx512<T: WithDType>(x: &[T], y: &mut [MaybeUninit<T>], stats: (T, T), affine: (T, T)) {
+    apply(x, y, stats, affine)
 }
 
 /// The element types of the fused kernels.
@@ -507,5 +771,104 @@ mod tests {
         let got = conv2d_instance_norm_leaky_relu(&x, &conv.folded().unwrap()).unwrap();
         assert_eq!(got.dims(), &[2, 4, 6, 5]);
         assert_close(&flat(&got), &want, 1e-10, "conv block");
+    }
+
+    /// Forward and every first-order gradient of the fused AdaIN + LReLU against the composed
+    /// ops' autograd (f64 and f32), and gamma's and beta's against finite differences.
+    #[test]
+    fn adain_leaky_relu_matches_the_composed_ops_and_finite_differences() {
+        let shape = [2, 3, 4, 5];
+        let n: usize = shape.iter().product();
+        let x = Var::from_tensor(&tensor(&values(n, 31), &shape)).unwrap();
+        // Gammas around 1 and of both signs, betas that put many outputs on either side of 0.
+        let gamma =
+            Var::from_tensor(&tensor(&values(6, 32), &[2, 3]).affine(1.5, 0.3).unwrap()).unwrap();
+        let beta = Var::from_tensor(&tensor(&values(6, 33), &[2, 3])).unwrap();
+        let c = tensor(&values(n, 34), &shape);
+        let run = |fused: bool, dtype: DType| {
+            let [x, g, b] = [&x, &gamma, &beta]
+                .map(|v| Var::from_tensor(&v.as_tensor().to_dtype(dtype).unwrap()).unwrap());
+            let y = if fused {
+                adain_leaky_relu(&x, &g, &b)
+            } else {
+                composed_adain_leaky_relu(&x, &g, &b)
+            }
+            .unwrap();
+            let grads = y
+                .mul(&c.to_dtype(dtype).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let d = |v: &Var| {
+                flat(
+                    &grads
+                        .get(v.as_tensor())
+                        .unwrap()
+                        .to_dtype(DType::F64)
+                        .unwrap(),
+                )
+            };
+            [flat(&y.to_dtype(DType::F64).unwrap()), d(&x), d(&g), d(&b)]
+        };
+        let want = run(false, DType::F64);
+        for (dtype, rtol) in [(DType::F64, 1e-10), (DType::F32, 1e-5)] {
+            for (what, (got, want)) in ["y", "dx", "dgamma", "dbeta"]
+                .iter()
+                .zip(run(true, dtype).iter().zip(&want))
+            {
+                assert_close(got, want, rtol, &format!("{dtype:?} {what}"));
+            }
+        }
+        let loss = |g: &[f64], b: &[f64]| {
+            let y =
+                composed_adain_leaky_relu(x.as_tensor(), &tensor(g, &[2, 3]), &tensor(b, &[2, 3]))
+                    .unwrap();
+            y.mul(&c)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let (g0, b0) = (flat(gamma.as_tensor()), flat(beta.as_tensor()));
+        assert_close(
+            &want[2],
+            &finite_diff(|g| loss(g, &b0), &g0, 1e-6),
+            1e-6,
+            "dgamma fd",
+        );
+        assert_close(
+            &want[3],
+            &finite_diff(|b| loss(&g0, b), &b0, 1e-6),
+            1e-6,
+            "dbeta fd",
+        );
+    }
+
+    #[test]
+    fn adain_double_backward_is_exact_inside_differentiable_gradients() {
+        let shape = [2, 2, 3, 3];
+        let n: usize = shape.iter().product();
+        let x = Var::from_tensor(&tensor(&values(n, 41), &shape)).unwrap();
+        let gamma = tensor(&values(4, 42), &[2, 2]).affine(1.5, 0.3).unwrap();
+        let beta = tensor(&values(4, 43), &[2, 2]);
+        let c = tensor(&values(n, 44), &shape);
+        let penalty = |fused: bool| {
+            let g = with_differentiable_gradients(|| {
+                let y = if fused {
+                    adain_leaky_relu(x.as_tensor(), &gamma, &beta)
+                } else {
+                    composed_adain_leaky_relu(x.as_tensor(), &gamma, &beta)
+                }
+                .unwrap();
+                let grads = y.mul(&c).unwrap().sum_all().unwrap().backward().unwrap();
+                grads.get(x.as_tensor()).unwrap().clone()
+            });
+            let grads = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            flat(grads.get(x.as_tensor()).unwrap())
+        };
+        assert_close(&penalty(true), &penalty(false), 1e-10, "double backward");
     }
 }

@@ -107,7 +107,28 @@ impl AdaIn {
     /// `xs` (B, C, ...) 2D or 3D map, `w` (B, style_dim) mapped style.
     pub fn forward(&self, xs: &Tensor, w: &Tensor) -> Result<Tensor> {
         let flat = flatten_spatial(xs, "AdaIN")?;
-        let (b, c, _) = flat.dims3()?;
+        let c = self.check(xs, w)?;
+        let gamma_beta = self.style.forward(w)?.unsqueeze(2)?;
+        let gamma = gamma_beta.narrow(1, 0, c)?;
+        // Contiguous, so the full-size broadcast add takes candle's fast path.
+        let beta = gamma_beta.narrow(1, c, c)?.contiguous()?;
+        normalize(&flat, Some(&gamma), Some(&beta))?.reshape(xs.shape())
+    }
+
+    /// `leaky_relu(self.forward(xs, w))`, the pair every AdaIN of S is followed by, as one
+    /// fused op with a fused backward on the CPU (see [`super::fused`]).
+    pub fn forward_leaky_relu(&self, xs: &Tensor, w: &Tensor) -> Result<Tensor> {
+        flatten_spatial(xs, "AdaIN")?;
+        let c = self.check(xs, w)?;
+        let gamma_beta = self.style.forward(w)?;
+        let gamma = gamma_beta.narrow(1, 0, c)?;
+        let beta = gamma_beta.narrow(1, c, c)?;
+        super::fused::adain_leaky_relu(xs, &gamma, &beta)
+    }
+
+    /// The channel count, after checking `xs` (B, C, ...) and `w` (B, style_dim) agree with it.
+    fn check(&self, xs: &Tensor, w: &Tensor) -> Result<usize> {
+        let (b, c) = (xs.dim(0)?, xs.dim(1)?);
         if c != self.channels || w.rank() != 2 || w.dim(0)? != b {
             bail!(
                 "AdaIN: expected a (B, {}, ...) map and a (B, style_dim) style, got {:?} and {:?}",
@@ -116,11 +137,7 @@ impl AdaIn {
                 w.shape()
             )
         }
-        let gamma_beta = self.style.forward(w)?.unsqueeze(2)?;
-        let gamma = gamma_beta.narrow(1, 0, c)?;
-        // Contiguous, so the full-size broadcast add takes candle's fast path.
-        let beta = gamma_beta.narrow(1, c, c)?.contiguous()?;
-        normalize(&flat, Some(&gamma), Some(&beta))?.reshape(xs.shape())
+        Ok(c)
     }
 }
 
