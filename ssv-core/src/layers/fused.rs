@@ -104,29 +104,11 @@ fn composed_adain_leaky_relu(xs: &Tensor, gamma: &Tensor, beta: &Tensor) -> Resu
 }
 
 /// The gradient of [`instance_norm_leaky_relu`] at `xs` for the output gradient `grad`, as
-/// differentiable composed ops: with `x^ = (x - mean) / std` and `g' = grad * lrelu'(x^)`,
-/// `dx = (g' - mean(g') - x^ mean(g' x^)) / std` per plane.
+/// differentiable composed ops: AdaIN's (see [`composed_adain_grads`]) at gamma 1, beta 0.
 fn composed_backward(xs: &Tensor, grad: &Tensor) -> Result<Tensor> {
-    let (b, c) = (xs.dim(0)?, xs.dim(1)?);
-    let flat = xs.reshape((b, c, ()))?;
-    let centered = flat.broadcast_sub(&flat.mean_keepdim(D::Minus1)?)?;
-    let inv_std = (centered.sqr()?.mean_keepdim(D::Minus1)? + EPS)?
-        .sqrt()?
-        .recip()?;
-    let x_hat = centered.broadcast_mul(&inv_std)?;
-    // lrelu' is piecewise constant: no gradient flows through it.
-    let slope = x_hat
-        .ge(0f64)?
-        .to_dtype(xs.dtype())?
-        .affine(1. - SLOPE, SLOPE)?
-        .detach();
-    let g = grad.reshape((b, c, ()))?.mul(&slope)?;
-    let mean_g = g.mean_keepdim(D::Minus1)?;
-    let mean_gx = g.mul(&x_hat)?.mean_keepdim(D::Minus1)?;
-    g.broadcast_sub(&mean_g)?
-        .sub(&x_hat.broadcast_mul(&mean_gx)?)?
-        .broadcast_mul(&inv_std)?
-        .reshape(xs.shape())
+    let planes = (xs.dim(0)?, xs.dim(1)?);
+    let gamma = Tensor::ones(planes, xs.dtype(), xs.device())?;
+    Ok(composed_adain_grads(xs, &gamma, &gamma.zeros_like()?, grad)?.0)
 }
 
 struct InstanceNormLeakyRelu;

@@ -263,7 +263,7 @@ fn store_tile(dst: &mut [f32], (h, w): (usize, usize), (y0, x0): (usize, usize),
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::conv2d::tests::assert_close;
+    use crate::layers::conv2d::tests::{assert_close, values};
     use candle_core::Device;
 
     /// Naive f64 correlation with zero padding 1, the independent reference.
@@ -295,18 +295,6 @@ mod tests {
             }
         }
         y
-    }
-
-    fn values(n: usize, seed: u64) -> Vec<f64> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2. - 1.
-            })
-            .collect()
     }
 
     #[test]
