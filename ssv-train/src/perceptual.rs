@@ -15,7 +15,11 @@ use candle_core::{DType, Device, Result, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use ssv_core::layers::{bilinear, conv2d::conv2d, leaky_relu};
+use ssv_core::layers::{
+    bilinear,
+    conv2d::{conv2d, conv2d_with_bias},
+    leaky_relu,
+};
 
 use crate::config::PerceptualConfig;
 
@@ -280,9 +284,7 @@ impl Perceptual for Torchvision {
                     bias,
                     stride: 1,
                     padding,
-                } => {
-                    conv2d(&xs, weight, *padding)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)?
-                }
+                } => conv2d_with_bias(&xs, weight, bias, *padding)?,
                 Layer::Conv {
                     weight,
                     bias,

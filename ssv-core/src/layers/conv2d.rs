@@ -16,10 +16,11 @@
 //! penalty differentiates the input gradient once more). Other devices and dtypes use candle's
 //! built-in `conv2d`.
 
+use super::bias::{add_in_place, channel_sum};
 use super::winograd::{self, Winograd3x3};
 use candle_core::backend::BackendStorage;
 use candle_core::{
-    bail, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor, WithDType,
+    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor, WithDType,
 };
 use candle_nn::{Init, VarBuilder};
 use gemm::Parallelism;
@@ -30,6 +31,38 @@ use std::borrow::Cow;
 /// `padding` on every side. Differentiable to any order.
 pub fn conv2d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
     conv2d_with_algo(xs, weight, padding, Conv2dAlgo::Auto)
+}
+
+/// [`conv2d`] plus `bias` (Cout) on every output channel. On the CPU the convolution op adds
+/// the bias in place and computes its gradient with [`channel_sum`]: no broadcast node, whose
+/// backward would be a slow strided reduction and one more full-size gradient.
+pub fn conv2d_with_bias(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    padding: usize,
+) -> Result<Tensor> {
+    let g = Geom::forward(xs.dims(), weight.dims(), padding)?;
+    if bias.dims() != [g.c_out] {
+        bail!(
+            "conv2d: the bias has shape {:?} but the weight has {} output channels",
+            bias.dims(),
+            g.c_out
+        )
+    }
+    let fast = xs.device().is_cpu()
+        && weight.device().is_cpu()
+        && bias.device().is_cpu()
+        && matches!(xs.dtype(), DType::F32 | DType::F64)
+        && xs.dtype() == weight.dtype()
+        && xs.dtype() == bias.dtype();
+    if fast {
+        let op = BiasedConv(ConvOp::new(Kind::Forward, padding, Conv2dAlgo::Auto));
+        xs.contiguous()?
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+    } else {
+        conv2d(xs, weight, padding)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)
+    }
 }
 
 /// [`conv2d`] with a chosen CPU algorithm, for benchmarks and tuning; its gradients use the
@@ -367,6 +400,60 @@ impl CustomOp2 for ConvOp {
                 when(b, &|| fwd.apply(a, grad))?,
             ),
         })
+    }
+}
+
+/// The forward convolution with a bias added to its output in place.
+struct BiasedConv(ConvOp);
+
+impl CustomOp3 for BiasedConv {
+    fn name(&self) -> &'static str {
+        "ssv-conv2d-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0.geom(l1.dims(), l2.dims())?;
+        let plane = g.ho() * g.wo();
+        Ok(match (s1, s2, s3) {
+            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
+                let (mut out, shape) = self.0.run(&g, contiguous(a, l1)?, contiguous(b, l2)?);
+                add_in_place(&mut out, contiguous(c, l3)?, plane);
+                (CpuStorage::F32(out), shape)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
+                let (mut out, shape) = self.0.run(&g, contiguous(a, l1)?, contiguous(b, l2)?);
+                add_in_place(&mut out, contiguous(c, l3)?, plane);
+                (CpuStorage::F64(out), shape)
+            }
+            _ => bail!(
+                "{}: f32 or f64 operands of one dtype expected, got {:?}, {:?} and {:?}",
+                self.name(),
+                s1.dtype(),
+                s2.dtype(),
+                s3.dtype()
+            ),
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = self.0.bwd(x, w, res, grad)?;
+        let db = bias.track_op().then(|| channel_sum(grad)).transpose()?;
+        Ok((dx, dw, db))
     }
 }
 
@@ -1286,7 +1373,7 @@ impl EqualConv2d {
 impl Module for EqualConv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let w = (&self.weight * self.scale)?;
-        conv2d(xs, &w, self.padding)?.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+        conv2d_with_bias(xs, &w, &self.bias, self.padding)
     }
 }
 
@@ -1341,8 +1428,13 @@ impl FoldedConv2d {
 
 impl Module for FoldedConv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.conv(xs)?
-            .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+        match &self.winograd {
+            Some(w) if w.accepts(xs) => {
+                w.forward(xs)?
+                    .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+            }
+            _ => conv2d_with_bias(xs, &self.weight, &self.bias, self.padding),
+        }
     }
 }
 
@@ -1678,6 +1770,47 @@ pub(crate) mod tests {
                 1e-7,
                 &format!("d penalty / dw {what}"),
             );
+        }
+    }
+
+    #[test]
+    fn biased_conv_second_gradients_match_finite_differences() {
+        let (b, ci, co, h, w, p) = (2, 2, 3, 4, 5, 1);
+        let (xs, ws, bs) = ([b, ci, h, w], [co, ci, 3, 3], [co]);
+        let (x0, w0, b0) = (
+            values(b * ci * h * w, 61),
+            values(co * ci * 9, 62),
+            values(co, 63),
+        );
+        let r = tensor(&values(b * co * h * w, 64), &[b, co, h, w]);
+        // penalty = ||dL/dx||^2 + ||dL/db||^2 with L = sum(r * conv(x, w, bias)^2): the bias
+        // reaches both through y, and dL/db through the channel sum.
+        let penalty = |x: &Var, w: &Var, bias: &Var| -> Tensor {
+            let y = conv2d_with_bias(x, w, bias, p).unwrap();
+            let loss = y.sqr().unwrap().mul(&r).unwrap().sum_all().unwrap();
+            let g = loss.backward().unwrap();
+            let gx = g.get(x).unwrap().sqr().unwrap().sum_all().unwrap();
+            (gx + g.get(bias).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap()
+        };
+        let (xv, wv, bv) = (var(&x0, &xs), var(&w0, &ws), var(&b0, &bs));
+        let grads = penalty(&xv, &wv, &bv).backward().unwrap();
+        let at = |x: &[f64], w: &[f64], bias: &[f64]| {
+            penalty(&var(x, &xs), &var(w, &ws), &var(bias, &bs))
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let checks = [
+            (&xv, finite_diff(|x| at(x, &w0, &b0), &x0, 1e-5), "x"),
+            (&wv, finite_diff(|w| at(&x0, w, &b0), &w0, 1e-5), "w"),
+            (
+                &bv,
+                finite_diff(|bias| at(&x0, &w0, bias), &b0, 1e-5),
+                "bias",
+            ),
+        ];
+        for (v, fd, what) in checks {
+            let got = flat(grads.get(v).unwrap());
+            assert_close(&got, &fd, 1e-7, &format!("d penalty / d{what}"));
         }
     }
 

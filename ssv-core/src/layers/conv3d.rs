@@ -10,11 +10,31 @@
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::conv2d::conv2d;
+use super::conv2d::{conv2d, conv2d_with_bias};
 
 /// (B, Cin, D, H, W) * (Cout, Cin, kd, kh, kw), zero padding `padding` on every side, stride 1
 /// (PyTorch `F.conv3d` cross-correlation). Differentiable as far as [`conv2d`] is.
 pub fn conv3d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
+    conv3d_impl(xs, weight, None, padding)
+}
+
+/// [`conv3d`] plus `bias` (Cout) on every output channel, added by the 2D convolution op (see
+/// [`conv2d_with_bias`]).
+pub fn conv3d_with_bias(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    padding: usize,
+) -> Result<Tensor> {
+    conv3d_impl(xs, weight, Some(bias), padding)
+}
+
+fn conv3d_impl(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    padding: usize,
+) -> Result<Tensor> {
     let (b, cin, d, h, w) = xs.dims5()?;
     let (cout, wcin, kd, kh, kw) = weight.dims5()?;
     if wcin != cin {
@@ -39,7 +59,11 @@ pub fn conv3d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
     let weight = weight
         .permute((0, 2, 1, 3, 4))?
         .reshape((cout, kd * cin, kh, kw))?;
-    let ys = conv2d(&stacked, &weight, padding)?;
+    // Output channel o of every slice is channel o of the volume, so the bias applies as is.
+    let ys = match bias {
+        Some(bias) => conv2d_with_bias(&stacked, &weight, bias, padding)?,
+        None => conv2d(&stacked, &weight, padding)?,
+    };
     let (_, _, hout, wout) = ys.dims4()?;
     ys.reshape((b, dout, cout, hout, wout))?
         .permute((0, 2, 1, 3, 4))?
@@ -88,7 +112,7 @@ impl EqualConv3d {
 impl Module for EqualConv3d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let w = (&self.weight * self.scale)?;
-        conv3d(xs, &w, self.padding)?.broadcast_add(&self.bias.reshape((1, (), 1, 1, 1))?)
+        conv3d_with_bias(xs, &w, &self.bias, self.padding)
     }
 }
 

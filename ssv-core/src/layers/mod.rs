@@ -1,6 +1,7 @@
 //! Building blocks that candle does not provide, each differentiable on the CPU.
 
 pub mod activation;
+pub mod bias;
 pub mod bilinear;
 pub mod conv2d;
 pub mod conv3d;
