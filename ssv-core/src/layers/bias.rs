@@ -74,7 +74,7 @@ impl CustomOp1 for ChannelSum {
 
 fn sums<T: WithDType>(x: &[T], channels: usize, plane: usize) -> Vec<T> {
     let stride = channels * plane;
-    let batch = if stride == 0 { 0 } else { x.len() / stride };
+    let batch = x.len().checked_div(stride).unwrap_or(0);
     (0..channels)
         .into_par_iter()
         .map(|c| {
