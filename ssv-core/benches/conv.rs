@@ -4,7 +4,7 @@
 //! alike. Prints medians of the repeats.
 //!
 //! `cargo bench -p ssv-core --bench conv [-- SECTION...]`, sections: `gemm`, `layers`, `algo`,
-//! `batch16`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
+//! `batch16`, `train`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
 //! (all of them by default), `net1` (`net` at batch 1).
 
 use candle_core::{Device, Result, Tensor, Var};
@@ -268,6 +268,60 @@ fn algo_table(title: &str, layers: &[Layer], batch: usize, budget: f64) -> Resul
     Ok(())
 }
 
+/// S's 3D convolutions (`small`, supplementary Table 5) as the 2D convolutions that conv3d
+/// runs: the three depth taps stacked on the channels, every depth slice an image.
+const SMALL_S3D: [Layer; 5] = [
+    (3 * 128, 64, 3, 1, 8),
+    (3 * 64, 64, 3, 1, 8),
+    (3 * 64, 32, 3, 1, 16),
+    (3 * 32, 32, 3, 1, 16),
+    (3 * 32, 16, 3, 1, 16),
+];
+
+/// Training cost per layer: forward, and forward + both gradients, per algorithm, with the
+/// GFLOP/s of the whole step (3x the forward's FLOPs).
+fn train_table(title: &str, layers: &[Layer], batch: usize) -> Result<()> {
+    println!("\n## {title}, batch {batch}: forward / forward+backward ms (step GFLOP/s)");
+    println!("| Cin->Cout k p @HxW | explicit | implicit | direct (auto beyond 1024 columns) |");
+    println!("|---|---|---|---|");
+    for l @ &(ci, co, k, p, h) in layers {
+        let x = Var::from_tensor(&randn(&[batch, ci, h, h])?)?;
+        let w = Var::from_tensor(&randn(&[co, ci, k, k])?)?;
+        let o = h + 2 * p + 1 - k;
+        let r = randn(&[batch, co, o, o])?;
+        let algos = [
+            Conv2dAlgo::Explicit,
+            Conv2dAlgo::Implicit,
+            Conv2dAlgo::Direct,
+        ];
+        let flops = 2. * macs(l) * batch as f64;
+        let mut cells = Vec::new();
+        for algo in algos {
+            let step = || -> Result<()> {
+                let y = conv2d_with_algo(&x, &w, p, algo)?;
+                let grads = y.mul(&r)?.sum_all()?.backward()?;
+                sync(grads.get(&x).expect("dx"))?;
+                sync(grads.get(&w).expect("dw"))
+            };
+            let t = race(
+                reps_for(3. * flops, 0.3),
+                &mut [
+                    &mut || sync(&conv2d_with_algo(&x, &w, p, algo)?),
+                    &mut || step(),
+                ],
+            )?;
+            cells.push(format!(
+                "{:.2} / {:.2} ({:.0})",
+                t[0] * 1e3,
+                t[1] * 1e3,
+                3. * flops / t[1] / 1e9
+            ));
+        }
+        println!("| {ci}->{co} {k}x{k} p{p} @{h} | {} |", cells.join(" | "));
+    }
+    Ok(())
+}
+
 fn backward_table() -> Result<()> {
     println!("\n## forward + backward (dx and dw), batch 8, 64->128 3x3 p1 @64x64: ms");
     let (b, ci, co, h) = (8, 64, 128, 64);
@@ -483,6 +537,10 @@ fn main() -> Result<()> {
     }
     if run("batch16") {
         layer_table("official V", &OFFICIAL, 16, 1.)?;
+    }
+    if run("train") {
+        train_table("small V", &SMALL, 8)?;
+        train_table("small S, 3D convs as stacked 2D", &SMALL_S3D, 8 * 16)?;
     }
     if run("backward") {
         backward_table()?;

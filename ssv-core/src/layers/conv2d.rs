@@ -308,7 +308,6 @@ impl ConvOp {
 
     fn run_on_worker<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
         let path = self.path::<T>(g);
-        let explicit = path == Path::Explicit;
         if g.batch == 0 {
             // An empty batch: no images to convolve, and a zero weight gradient.
             let shape: Shape = match self.kind {
@@ -324,11 +323,11 @@ impl ConvOp {
                 (g.batch, g.c_out, g.ho(), g.wo()).into(),
             ),
             Kind::InputGrad => (
-                input_grad_cpu(g, a, b, explicit),
+                input_grad_cpu(g, a, b, path),
                 (g.batch, g.c_in, g.h, g.w).into(),
             ),
             Kind::WeightGrad => (
-                weight_grad_cpu(g, a, b, explicit),
+                weight_grad_cpu(g, a, b, path),
                 (g.c_out, g.c_in, g.kh, g.kw).into(),
             ),
         }
@@ -489,6 +488,20 @@ pub(super) trait Elem: WithDType {
     ) {
         unreachable!("no direct kernel")
     }
+
+    /// `dw[r, k] += sum_(image, n) g_image[r, n] * src_image[offsets[k] + n]` for r < rows,
+    /// n < len, over `images` = (source offset, gradient offset) pairs, the gradient's rows
+    /// `g_rs` apart.
+    fn weight_grad_direct(
+        _src: &[Self],
+        _offsets: &[usize],
+        _g: &[Self],
+        _images: &[(usize, usize)],
+        _shape: (usize, usize, usize),
+        _dw: &mut [Self],
+    ) {
+        unreachable!("no direct kernel")
+    }
 }
 
 impl Elem for f64 {}
@@ -515,6 +528,18 @@ impl Elem for f32 {
         parallel: bool,
     ) {
         direct::correlate(src, offsets, packed, shape, dst, dst_rs, parallel)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn weight_grad_direct(
+        src: &[f32],
+        offsets: &[usize],
+        g: &[f32],
+        images: &[(usize, usize)],
+        shape: (usize, usize, usize),
+        dw: &mut [f32],
+    ) {
+        direct::weight_grad(src, offsets, g, images, shape, dw)
     }
 }
 
@@ -960,9 +985,33 @@ fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
 /// dx: the explicit path's W^T * G then col2im, or else the full correlation of the output
 /// gradient with the flipped, transposed kernel: pad the gradient by `k - 1 - p` (a crop when
 /// p > k - 1) and run the forward kernel.
-fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], explicit: bool) -> Vec<T> {
+fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> {
     let (ho, wo, k) = (g.ho(), g.wo(), g.c_in * g.taps());
-    if explicit {
+    if path == Path::Direct && g.pad < g.kh.min(g.kw) {
+        // The adjoint is itself a stride-1 convolution: of the output gradient, padded by
+        // k - 1 - p, with the flipped kernel whose in and out channels trade places.
+        let flipped = Geom {
+            c_in: g.c_out,
+            c_out: g.c_in,
+            h: ho,
+            w: wo,
+            pad: g.kh - 1 - g.pad,
+            ..*g
+        };
+        if g.kh == g.kw {
+            let taps = g.taps();
+            let mut wt = vec![T::from_f64(0.); w.len()];
+            for (o, filters) in w.chunks_exact(g.c_in * taps).enumerate() {
+                for (i, tap) in filters.chunks_exact(taps).enumerate() {
+                    for (t, &v) in tap.iter().enumerate() {
+                        wt[(i * g.c_out + o) * taps + taps - 1 - t] = v;
+                    }
+                }
+            }
+            return forward_cpu(&flipped, grad, &wt, Path::Direct);
+        }
+    }
+    if path == Path::Explicit {
         let n = g.batch * ho * wo;
         let gy = swap_outer(grad, (g.batch, g.c_out, ho * wo));
         let mut gcol = vec![T::from_f64(0.); k * n];
@@ -998,9 +1047,12 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], explicit: bool) -> Vec
 /// of G (Cout x L) * X_tap^T (L x Cin), with G the output gradient spread onto the
 /// padded-width grid (zeros in the wrapped columns) so that the forward pass's strided view of
 /// the padded input serves again.
-fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], explicit: bool) -> Vec<T> {
+fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T> {
     let (hp, wp, ho, wo, taps) = (g.hp(), g.wp(), g.ho(), g.wo(), g.taps());
-    if explicit {
+    if path == Path::Direct {
+        return weight_grad_direct(g, x, grad);
+    }
+    if path == Path::Explicit {
         let (n, k) = (g.batch * ho * wo, g.c_in * taps);
         let (col, gy) = (im2col(g, x), swap_outer(grad, (g.batch, g.c_out, ho * wo)));
         let mut gw = vec![T::from_f64(0.); g.c_out * k];
@@ -1094,6 +1146,67 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], explicit: bool) -> Ve
     out
 }
 
+/// dw by the direct kernel: each thread pads its share of the images and spreads their
+/// output gradients onto the padded-width grid (zeros in the wrapped columns), then every
+/// weight is a dot product of a gradient row with a shifted source row, read in place; images
+/// are taken a few at a time so that each tile of accumulators covers at least
+/// [`DIRECT_DW_POSITIONS`] positions before its horizontal sums.
+fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
+    let (hp, wp, ho, wo) = (g.hp(), g.wp(), g.ho(), g.wo());
+    let (in_len, g_len, k) = (g.c_in * g.h * g.w, g.c_out * ho * wo, g.c_in * g.taps());
+    let (padded_len, len) = (g.c_in * hp * wp, (ho - 1) * wp + wo);
+    let offsets: Vec<usize> = (0..g.c_in)
+        .flat_map(|c| (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hp + i) * wp + j)))
+        .collect();
+    let per_group = DIRECT_DW_POSITIONS.div_ceil(len).max(1);
+    let threads = rayon::current_num_threads().clamp(1, g.batch);
+    let partials: Vec<Vec<T>> = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let images = g.batch * t / threads..g.batch * (t + 1) / threads;
+            let n = images.len();
+            let (mut src, mut wide, mut one) = (
+                Vec::new(),
+                vec![T::from_f64(0.); n * g.c_out * len],
+                Vec::new(),
+            );
+            src.reserve(n * padded_len);
+            for (i, b) in images.enumerate() {
+                let pad = (g.pad as isize, g.pad as isize);
+                pad_into(
+                    &x[b * in_len..][..in_len],
+                    (g.c_in, g.h, g.w),
+                    pad,
+                    &mut one,
+                );
+                src.extend_from_slice(&one);
+                let dst = &mut wide[i * g.c_out * len..][..g.c_out * len];
+                for (row, r) in grad[b * g_len..][..g_len].chunks_exact(wo).enumerate() {
+                    let d = (row / ho) * len + (row % ho) * wp;
+                    dst[d..d + wo].copy_from_slice(r);
+                }
+            }
+            let mut dw = vec![T::from_f64(0.); g.c_out * k];
+            let pairs: Vec<(usize, usize)> = (0..n)
+                .map(|i| (i * padded_len, i * g.c_out * len))
+                .collect();
+            for group in pairs.chunks(per_group) {
+                T::weight_grad_direct(&src, &offsets, &wide, group, (g.c_out, len, len), &mut dw);
+            }
+            dw
+        })
+        .collect();
+    let mut dw = partials[0].clone();
+    for part in &partials[1..] {
+        dw.iter_mut().zip(part).for_each(|(a, &p)| *a += p);
+    }
+    dw
+}
+
+/// Positions each accumulator tile of the direct weight gradient sums over before it is
+/// reduced: the reduction costs about as much as 8 of its 16-wide steps.
+const DIRECT_DW_POSITIONS: usize = 2048;
+
 /// A direct-convolution kernel for f32 on AVX-512: the GEMM `dst = W * X` where row k of X is
 /// `src[offsets[k]..]`, read straight from the padded image with vector loads. gemm would pack
 /// X first, a copy that costs as much as the arithmetic when few output channels share each
@@ -1172,23 +1285,21 @@ mod direct {
                 for b in 0..blocks {
                     let w = &packed[(b * k + k0) * ROWS..(b * k + k1) * ROWS];
                     let rows = (rows - b * ROWS).min(ROWS);
-                    for y in ys.clone() {
-                        // SAFETY: AVX-512 is present and every read is below offsets[k] +
-                        // (ho - 1) * ws + wo <= src.len() (both asserted); task c reads and
-                        // writes only its output rows ys, inside dst (asserted), so tasks never
-                        // touch the same element.
-                        unsafe {
-                            rows_span(
-                                src,
-                                &offsets[k0..k1],
-                                w,
-                                rows,
-                                (y * ws, y * wo, wo),
-                                dst.at(b * ROWS * dst_rs),
-                                dst_rs,
-                                k0 > 0,
-                            )
-                        }
+                    // SAFETY: AVX-512 is present and every read is below offsets[k] +
+                    // (ho - 1) * ws + wo <= src.len() (both asserted); task c reads and writes
+                    // only its output rows ys, inside dst (asserted), so tasks never touch the
+                    // same element.
+                    unsafe {
+                        rows_span(
+                            src,
+                            &offsets[k0..k1],
+                            w,
+                            rows,
+                            (ys.clone(), ws, wo),
+                            dst.at(b * ROWS * dst_rs),
+                            dst_rs,
+                            k0 > 0,
+                        )
                     }
                 }
             }
@@ -1197,6 +1308,138 @@ mod direct {
             (0..chunks).into_par_iter().for_each(task);
         } else {
             (0..chunks).for_each(task);
+        }
+    }
+
+    /// Rows of output gradient by offsets of source per weight-gradient tile: 24
+    /// accumulators, and per 16 positions 4 + 6 loads for 24 fused multiply-adds.
+    const DW_ROWS: usize = 4;
+    const DW_TAPS: usize = 6;
+
+    /// `dw[r * k + kk] += sum_(image, n < len) g[gi + r * g_rs + n] * src[si + offsets[kk] +
+    /// n]` over `images` = [(si, gi)], k = offsets.len(), for r < rows.
+    pub fn weight_grad(
+        src: &[f32],
+        offsets: &[usize],
+        g: &[f32],
+        images: &[(usize, usize)],
+        (rows, len, g_rs): (usize, usize, usize),
+        dw: &mut [f32],
+    ) {
+        let k = offsets.len();
+        assert!(
+            is_x86_feature_detected!("avx512f"),
+            "direct conv needs AVX-512"
+        );
+        assert!(dw.len() == rows * k, "weight gradient of the wrong size");
+        if rows == 0 || len == 0 {
+            return;
+        }
+        for &(si, gi) in images {
+            assert!(
+                offsets.iter().all(|&o| si + o + len <= src.len()),
+                "source too short"
+            );
+            assert!(
+                gi + (rows - 1) * g_rs + len <= g.len(),
+                "gradient too short"
+            );
+        }
+        let (full_rows, full_taps) = (rows - rows % DW_ROWS, k - k % DW_TAPS);
+        for r in (0..rows).step_by(DW_ROWS) {
+            for kk in (0..k).step_by(DW_TAPS) {
+                // SAFETY: AVX-512 is present, and every read is inside src and g (asserted
+                // for every image, offset and row); the writes are to dw's (r.., kk..) block.
+                unsafe {
+                    if r < full_rows && kk < full_taps {
+                        dot_tile::<DW_ROWS, DW_TAPS>(
+                            src,
+                            &offsets[kk..],
+                            g,
+                            images,
+                            (r, len, g_rs),
+                            dw,
+                            kk,
+                            k,
+                        );
+                    } else {
+                        for r in r..(r + DW_ROWS).min(rows) {
+                            for kk in kk..(kk + DW_TAPS).min(k) {
+                                dot_tile::<1, 1>(
+                                    src,
+                                    &offsets[kk..],
+                                    g,
+                                    images,
+                                    (r, len, g_rs),
+                                    dw,
+                                    kk,
+                                    k,
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// One M x N block of [`weight_grad`]: rows r.., offsets `offsets[..N]`, at dw column kk.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn dot_tile<const M: usize, const N: usize>(
+        src: &[f32],
+        offsets: &[usize],
+        g: &[f32],
+        images: &[(usize, usize)],
+        (r, len, g_rs): (usize, usize, usize),
+        dw: &mut [f32],
+        kk: usize,
+        k: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); N]; M];
+        let tail = (len % 16) as u32;
+        let mask = if tail == 0 {
+            0
+        } else {
+            (u32::MAX >> (32 - tail)) as __mmask16
+        };
+        let step = |acc: &mut [[__m512; N]; M],
+                    gp: [*const f32; M],
+                    sp: [*const f32; N],
+                    mask: Option<__mmask16>| {
+            let load = |p: *const f32| match mask {
+                None => _mm512_loadu_ps(p),
+                Some(m) => _mm512_maskz_loadu_ps(m, p),
+            };
+            let gv: [__m512; M] = std::array::from_fn(|i| load(gp[i]));
+            for (j, &p) in sp.iter().enumerate() {
+                let sv = load(p);
+                for (acc, &gv) in acc.iter_mut().zip(&gv) {
+                    acc[j] = _mm512_fmadd_ps(gv, sv, acc[j]);
+                }
+            }
+        };
+        for &(si, gi) in images {
+            let gp: [*const f32; M] = std::array::from_fn(|i| g.as_ptr().add(gi + (r + i) * g_rs));
+            let sp: [*const f32; N] = std::array::from_fn(|j| src.as_ptr().add(si + offsets[j]));
+            let mut n = 0;
+            while n + 16 <= len {
+                step(&mut acc, gp.map(|p| p.add(n)), sp.map(|p| p.add(n)), None);
+                n += 16;
+            }
+            if mask != 0 {
+                step(
+                    &mut acc,
+                    gp.map(|p| p.add(n)),
+                    sp.map(|p| p.add(n)),
+                    Some(mask),
+                );
+            }
+        }
+        for (i, acc) in acc.iter().enumerate() {
+            for (j, &a) in acc.iter().enumerate() {
+                dw[(r + i) * k + kk + j] += _mm512_reduce_add_ps(a);
+            }
         }
     }
 
@@ -1214,6 +1457,9 @@ mod direct {
 
     const _: () = assert!(VECS == 3, "rows_span dispatches on 1..=3 vectors");
 
+    /// Output rows `ys` (each `wo` wide, read from source rows `ws` apart) in tiles of up to
+    /// VECS vectors. A tile may span rows: narrow maps (16 wide: S's volume slices, V's 16x16
+    /// layers) would otherwise get one vector per tile, 8 accumulators, and wait on loads.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     unsafe fn rows_span(
@@ -1221,30 +1467,66 @@ mod direct {
         offsets: &[usize],
         w: &[f32],
         rows: usize,
-        (s0, d0, len): (usize, usize, usize),
+        (ys, ws, wo): (std::ops::Range<usize>, usize, usize),
         dst: *mut f32,
         dst_rs: usize,
         accumulate: bool,
     ) {
-        // The row in about equal tiles of whole vectors (64 = 32 + 32, not 48 + 16).
-        let (total, tiles) = (len.div_ceil(16), len.div_ceil(16 * VECS));
+        let per_row = wo.div_ceil(16);
+        // Vector i: (source offset, destination offset, lanes that hold positions).
+        let vector = |i: usize| {
+            let (y, v) = (ys.start + i / per_row, 16 * (i % per_row));
+            let lanes = (wo - v).min(16) as u32;
+            (
+                y * ws + v,
+                y * wo + v,
+                (u32::MAX >> (32 - lanes)) as __mmask16,
+            )
+        };
+        // In about equal tiles of whole vectors (4 = 2 + 2, not 3 + 1).
+        let total = ys.len() * per_row;
+        let tiles = total.div_ceil(VECS);
+        let (s, d) = (src.as_ptr(), dst);
         for t in 0..tiles {
             let (v0, v1) = (total * t / tiles, total * (t + 1) / tiles);
-            let (n0, n) = (16 * v0, (16 * v1).min(len) - 16 * v0);
-            let vecs = v1 - v0;
-            // Lanes of the last vector that hold positions (all 16 in full tiles).
-            let mask = (u32::MAX >> (32 - (n - 16 * (vecs - 1)))) as __mmask16;
-            let (s, d) = (src.as_ptr().add(s0 + n0), dst.add(d0 + n0));
-            match vecs {
-                1 => tile::<1>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
-                2 => tile::<2>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
-                _ => tile::<3>(s, offsets, w, mask, d, dst_rs, rows, accumulate),
+            match v1 - v0 {
+                1 => tile::<1>(
+                    s,
+                    offsets,
+                    w,
+                    std::array::from_fn(|v| vector(v0 + v)),
+                    d,
+                    dst_rs,
+                    rows,
+                    accumulate,
+                ),
+                2 => tile::<2>(
+                    s,
+                    offsets,
+                    w,
+                    std::array::from_fn(|v| vector(v0 + v)),
+                    d,
+                    dst_rs,
+                    rows,
+                    accumulate,
+                ),
+                _ => tile::<3>(
+                    s,
+                    offsets,
+                    w,
+                    std::array::from_fn(|v| vector(v0 + v)),
+                    d,
+                    dst_rs,
+                    rows,
+                    accumulate,
+                ),
             }
         }
     }
 
-    /// ROWS x 16V outputs: per k, V loads of the source (the last one masked) and ROWS
-    /// broadcasts of the weight feed ROWS * V fused multiply-adds.
+    /// ROWS x V vectors of outputs: per k, V (masked) loads of the source and ROWS broadcasts
+    /// of the weight feed ROWS * V fused multiply-adds. Vector v reads `src + offset + s_v` and
+    /// writes `dst + r * dst_rs + d_v` under its mask, for `vectors[v] = (s_v, d_v, mask)`.
     /// With `accumulate` the tile adds onto what `dst` holds (a later slab of source rows).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
@@ -1252,7 +1534,7 @@ mod direct {
         src: *const f32,
         offsets: &[usize],
         w: &[f32],
-        mask: __mmask16,
+        vectors: [(usize, usize, __mmask16); V],
         dst: *mut f32,
         dst_rs: usize,
         rows: usize,
@@ -1261,24 +1543,16 @@ mod direct {
         let mut acc = [[_mm512_setzero_ps(); V]; ROWS];
         if accumulate {
             for (r, acc) in acc.iter_mut().enumerate().take(rows) {
-                for (v, a) in acc.iter_mut().enumerate() {
-                    let d = dst.add(r * dst_rs + 16 * v);
-                    *a = if v + 1 < V {
-                        _mm512_loadu_ps(d)
-                    } else {
-                        _mm512_maskz_loadu_ps(mask, d)
-                    };
+                for (a, &(_, dv, mask)) in acc.iter_mut().zip(&vectors) {
+                    *a = _mm512_maskz_loadu_ps(mask, dst.add(r * dst_rs + dv));
                 }
             }
         }
         for (wk, &o) in w.chunks_exact(ROWS).zip(offsets) {
             let p = src.add(o);
             let x: [__m512; V] = std::array::from_fn(|v| {
-                if v + 1 < V {
-                    _mm512_loadu_ps(p.add(16 * v))
-                } else {
-                    _mm512_maskz_loadu_ps(mask, p.add(16 * v))
-                }
+                let (sv, _, mask) = vectors[v];
+                _mm512_maskz_loadu_ps(mask, p.add(sv))
             });
             for (acc, &wr) in acc.iter_mut().zip(wk) {
                 let b = _mm512_set1_ps(wr);
@@ -1288,13 +1562,8 @@ mod direct {
             }
         }
         for (r, acc) in acc.iter().enumerate().take(rows) {
-            for (v, &a) in acc.iter().enumerate() {
-                let d = dst.add(r * dst_rs + 16 * v);
-                if v + 1 < V {
-                    _mm512_storeu_ps(d, a)
-                } else {
-                    _mm512_mask_storeu_ps(d, mask, a)
-                }
+            for (&a, &(_, dv, mask)) in acc.iter().zip(&vectors) {
+                _mm512_mask_storeu_ps(dst.add(r * dst_rs + dv), mask, a)
             }
         }
     }
@@ -1609,6 +1878,53 @@ pub(crate) mod tests {
                 let y = in_pool(threads, || conv2d_with_algo(&xt, &wt, p, algo)).unwrap();
                 assert_eq!(y.dims(), shape);
                 assert_close(&flat(&y), &want, 1e-5, &format!("{algo:?} B{b} t{threads}"));
+            }
+        }
+    }
+
+    #[test]
+    fn direct_gradients_match_the_f64_explicit_path() {
+        // f32 runs the AVX-512 kernels (where present): the input gradient as the flipped
+        // convolution, the weight gradient as dot products. 7 output and 5 * taps source rows
+        // leave partial tiles; 13-wide rows and 3 images per thread leave masked tails and
+        // groups; 1 thread and 3 images, or 2 threads and an odd batch, split differently.
+        let cases = [
+            (3, 3, 1),
+            (1, 1, 0),
+            (4, 4, 0),
+            (3, 3, 0),
+            (3, 3, 2),
+            (2, 3, 1),
+        ];
+        let (ci, co, h, w) = (5, 7, 9, 13);
+        for (case, &(kh, kw, p)) in cases.iter().enumerate() {
+            for (b, threads) in [(3, 2), (3, 1), (6, 2)] {
+                let seed = 100 + 10 * case as u64 + b as u64;
+                let (xs, ws) = ([b, ci, h, w], [co, ci, kh, kw]);
+                let (ho, wo) = (h + 2 * p + 1 - kh, w + 2 * p + 1 - kw);
+                let (x0, w0) = (
+                    values(b * ci * h * w, seed),
+                    values(co * ci * kh * kw, seed + 1),
+                );
+                let r = values(b * co * ho * wo, seed + 2);
+                let grads = |dtype: DType, algo: Conv2dAlgo| {
+                    let x = Var::from_tensor(&tensor(&x0, &xs).to_dtype(dtype).unwrap()).unwrap();
+                    let wv = Var::from_tensor(&tensor(&w0, &ws).to_dtype(dtype).unwrap()).unwrap();
+                    let r = tensor(&r, &[b, co, ho, wo]).to_dtype(dtype).unwrap();
+                    let g = in_pool(threads, || {
+                        conv2d_with_algo(&x, &wv, p, algo)?
+                            .mul(&r)?
+                            .sum_all()?
+                            .backward()
+                    })
+                    .unwrap();
+                    (flat(g.get(&x).unwrap()), flat(g.get(&wv).unwrap()))
+                };
+                let (want_x, want_w) = grads(DType::F64, Conv2dAlgo::Explicit);
+                let (got_x, got_w) = grads(DType::F32, Conv2dAlgo::Direct);
+                let what = format!("{kh}x{kw} p{p} B{b} t{threads}");
+                assert_close(&got_x, &want_x, 1e-5, &format!("dx {what}"));
+                assert_close(&got_w, &want_w, 1e-5, &format!("dw {what}"));
             }
         }
     }
