@@ -964,18 +964,37 @@ fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
                 (x, g.c_in * g.h * g.w),
                 g.c_out * spatial,
                 |x, y, s, par| {
-                    // Straight into the output: the kernel skips the wrapped-around columns.
                     let (hs, ws) = pad_into(x, (g.c_in, g.h, g.w), pad, &mut s.padded);
                     debug_assert_eq!((hs, ws), (g.hp(), g.wp()));
-                    T::correlate_direct(
-                        &s.padded,
-                        &offsets,
-                        &packed,
-                        (g.c_out, g.ho(), g.wo(), ws),
-                        y,
-                        spatial,
-                        !matches!(par, Parallelism::None),
-                    )
+                    let (ho, wo) = (g.ho(), g.wo());
+                    let parallel = !matches!(par, Parallelism::None);
+                    // Rows narrower than a vector leave lanes idle (half of them at 8 wide);
+                    // computing on the padded-width grid, wrapped columns included, fills
+                    // them, at the cost of compacting the rows afterwards.
+                    let len = (ho - 1) * ws + wo;
+                    if len.div_ceil(16) < ho * wo.div_ceil(16) {
+                        s.wide.resize(g.c_out * len, T::from_f64(0.));
+                        let shape = (g.c_out, 1, len, len);
+                        T::correlate_direct(
+                            &s.padded,
+                            &offsets,
+                            &packed,
+                            shape,
+                            &mut s.wide,
+                            len,
+                            parallel,
+                        );
+                        for (row, o) in y.chunks_exact_mut(wo).enumerate() {
+                            let start = (row / ho) * len + (row % ho) * ws;
+                            o.copy_from_slice(&s.wide[start..start + wo]);
+                        }
+                    } else {
+                        // Straight into the output: the kernel skips the wrapped-around columns.
+                        let shape = (g.c_out, ho, wo, ws);
+                        T::correlate_direct(
+                            &s.padded, &offsets, &packed, shape, y, spatial, parallel,
+                        )
+                    }
                 },
             )
         }
@@ -1158,7 +1177,12 @@ fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
     let offsets: Vec<usize> = (0..g.c_in)
         .flat_map(|c| (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hp + i) * wp + j)))
         .collect();
-    let per_group = DIRECT_DW_POSITIONS.div_ceil(len).max(1);
+    // Enough positions to amortise the sums, few enough images for their gradient rows to
+    // stay in L2 while every block of source rows passes over them.
+    let per_group = DIRECT_DW_POSITIONS
+        .div_ceil(len)
+        .min(DIRECT_DW_GRADIENT_FLOATS / (g.c_out * len))
+        .max(1);
     let threads = rayon::current_num_threads().clamp(1, g.batch);
     let partials: Vec<Vec<T>> = (0..threads)
         .into_par_iter()
@@ -1206,6 +1230,9 @@ fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
 /// Positions each accumulator tile of the direct weight gradient sums over before it is
 /// reduced: the reduction costs about as much as 8 of its 16-wide steps.
 const DIRECT_DW_POSITIONS: usize = 2048;
+
+/// The output-gradient floats of one group of images: 256 KiB, a quarter of Zen 4's L2.
+const DIRECT_DW_GRADIENT_FLOATS: usize = 64 * 1024;
 
 /// A direct-convolution kernel for f32 on AVX-512: the GEMM `dst = W * X` where row k of X is
 /// `src[offsets[k]..]`, read straight from the padded image with vector loads. gemm would pack
@@ -1346,8 +1373,10 @@ mod direct {
             );
         }
         let (full_rows, full_taps) = (rows - rows % DW_ROWS, k - k % DW_TAPS);
-        for r in (0..rows).step_by(DW_ROWS) {
-            for kk in (0..k).step_by(DW_TAPS) {
+        // The source rows of one block of offsets serve every block of gradient rows while
+        // they are in L1; the gradient rows of the group come again from L2.
+        for kk in (0..k).step_by(DW_TAPS) {
+            for r in (0..rows).step_by(DW_ROWS) {
                 // SAFETY: AVX-512 is present, and every read is inside src and g (asserted
                 // for every image, offset and row); the writes are to dw's (r.., kk..) block.
                 unsafe {
@@ -1397,43 +1426,23 @@ mod direct {
         k: usize,
     ) {
         let mut acc = [[_mm512_setzero_ps(); N]; M];
-        let tail = (len % 16) as u32;
-        let mask = if tail == 0 {
-            0
-        } else {
-            (u32::MAX >> (32 - tail)) as __mmask16
-        };
-        let step = |acc: &mut [[__m512; N]; M],
-                    gp: [*const f32; M],
-                    sp: [*const f32; N],
-                    mask: Option<__mmask16>| {
-            let load = |p: *const f32| match mask {
-                None => _mm512_loadu_ps(p),
-                Some(m) => _mm512_maskz_loadu_ps(m, p),
-            };
-            let gv: [__m512; M] = std::array::from_fn(|i| load(gp[i]));
-            for (j, &p) in sp.iter().enumerate() {
-                let sv = load(p);
-                for (acc, &gv) in acc.iter_mut().zip(&gv) {
-                    acc[j] = _mm512_fmadd_ps(gv, sv, acc[j]);
-                }
-            }
-        };
+        // One loop body for whole and partial vectors (masked loads cost the same on
+        // AVX-512): a separate tail step spilled the accumulators once per image.
+        let lanes = if len % 16 == 0 { 16 } else { len % 16 };
+        let last = ((1u32 << lanes) - 1) as __mmask16;
         for &(si, gi) in images {
             let gp: [*const f32; M] = std::array::from_fn(|i| g.as_ptr().add(gi + (r + i) * g_rs));
             let sp: [*const f32; N] = std::array::from_fn(|j| src.as_ptr().add(si + offsets[j]));
-            let mut n = 0;
-            while n + 16 <= len {
-                step(&mut acc, gp.map(|p| p.add(n)), sp.map(|p| p.add(n)), None);
-                n += 16;
-            }
-            if mask != 0 {
-                step(
-                    &mut acc,
-                    gp.map(|p| p.add(n)),
-                    sp.map(|p| p.add(n)),
-                    Some(mask),
-                );
+            for n in (0..len).step_by(16) {
+                let mask = if n + 16 <= len { 0xFFFF } else { last };
+                let gv: [__m512; M] =
+                    std::array::from_fn(|i| _mm512_maskz_loadu_ps(mask, gp[i].add(n)));
+                for (j, &p) in sp.iter().enumerate() {
+                    let sv = _mm512_maskz_loadu_ps(mask, p.add(n));
+                    for (acc, &gv) in acc.iter_mut().zip(&gv) {
+                        acc[j] = _mm512_fmadd_ps(gv, sv, acc[j]);
+                    }
+                }
             }
         }
         for (i, acc) in acc.iter().enumerate() {
