@@ -1177,12 +1177,7 @@ fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
     let offsets: Vec<usize> = (0..g.c_in)
         .flat_map(|c| (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hp + i) * wp + j)))
         .collect();
-    // Enough positions to amortise the sums, few enough images for their gradient rows to
-    // stay in L2 while every block of source rows passes over them.
-    let per_group = DIRECT_DW_POSITIONS
-        .div_ceil(len)
-        .min(DIRECT_DW_GRADIENT_FLOATS / (g.c_out * len))
-        .max(1);
+    let per_group = weight_grad_group(len, g.c_out);
     let threads = rayon::current_num_threads().clamp(1, g.batch);
     let partials: Vec<Vec<T>> = (0..threads)
         .into_par_iter()
@@ -1227,19 +1222,26 @@ fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
     dw
 }
 
-/// Positions each accumulator tile of the direct weight gradient sums over before it is
-/// reduced: the reduction costs about as much as 8 of its 16-wide steps.
-const DIRECT_DW_POSITIONS: usize = 2048;
-
-/// The output-gradient floats of one group of images: 256 KiB, a quarter of Zen 4's L2.
-const DIRECT_DW_GRADIENT_FLOATS: usize = 64 * 1024;
+/// How many images of `len` positions (on the padded-width grid) and `rows` gradient rows
+/// each a direct weight-gradient call should take: enough positions to amortise the
+/// horizontal sums (about 8 of the kernel's 16-wide steps each), few enough images for their
+/// gradient rows (256 KiB, a quarter of Zen 4's L2) to stay in L2 while every block of source
+/// rows passes over them.
+pub(super) fn weight_grad_group(len: usize, rows: usize) -> usize {
+    const POSITIONS: usize = 2048;
+    const GRADIENT_FLOATS: usize = 64 * 1024;
+    POSITIONS
+        .div_ceil(len.max(1))
+        .min(GRADIENT_FLOATS / (rows * len).max(1))
+        .max(1)
+}
 
 /// A direct-convolution kernel for f32 on AVX-512: the GEMM `dst = W * X` where row k of X is
 /// `src[offsets[k]..]`, read straight from the padded image with vector loads. gemm would pack
 /// X first, a copy that costs as much as the arithmetic when few output channels share each
 /// input (V's small preset); here only the weight is repacked, once per call.
 #[cfg(target_arch = "x86_64")]
-mod direct {
+pub(super) mod direct {
     use rayon::prelude::*;
     use std::arch::x86_64::*;
 
@@ -1336,6 +1338,11 @@ mod direct {
         } else {
             (0..chunks).for_each(task);
         }
+    }
+
+    /// Whether this CPU runs these kernels.
+    pub fn available() -> bool {
+        is_x86_feature_detected!("avx512f")
     }
 
     /// Rows of output gradient by offsets of source per weight-gradient tile: 24
@@ -1832,7 +1839,7 @@ pub(crate) mod tests {
         (3, 1, 2),
     ];
 
-    fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    pub(crate) fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
         rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()

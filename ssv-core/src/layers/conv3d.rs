@@ -37,6 +37,10 @@ fn conv3d_impl(
 ) -> Result<Tensor> {
     let (b, cin, d, h, w) = xs.dims5()?;
     let (cout, wcin, kd, kh, kw) = weight.dims5()?;
+    #[cfg(target_arch = "x86_64")]
+    if super::direct3d::supports(xs, weight, padding) && wcin == cin {
+        return super::direct3d::conv3d(xs, weight, bias, padding);
+    }
     if wcin != cin {
         bail!("conv3d: input has {cin} channels but the weight expects {wcin}");
     }

@@ -5,6 +5,8 @@ pub mod bias;
 pub mod bilinear;
 pub mod conv2d;
 pub mod conv3d;
+#[cfg(target_arch = "x86_64")]
+mod direct3d;
 pub mod fused;
 pub mod linear;
 pub mod norm;
