@@ -5,9 +5,8 @@
 //! scalars for the style and viewpoint parts); the weights of [`crate::config::LossWeights`]
 //! are applied by the trainer so that every term can be logged on its own scale.
 
-use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
-use ssv_core::layers::fused;
+use ssv_core::layers::{conv2d, fused};
 use ssv_core::viewpoint::{viewpoint_loss, ViewpointTargets};
 use ssv_core::{VOutput, ViewpointNet};
 
@@ -62,7 +61,7 @@ pub fn l_dis(
 /// WGAN-GP's penalty (Gulrajani et al. 2017): its gradient with respect to V's weights goes
 /// through `grad_x c`, a double backward; this needs `CANDLE_GRAD_DO_NOT_DETACH=1` (set by the
 /// workspace's `.cargo/config.toml` and by the `ssv-train` binary) or it is silently wrong.
-/// Its inner backward runs through [`differentiable_backward`].
+/// Its inner backward runs through [`differentiable_input_gradient`].
 pub fn gradient_penalty(
     v: &ViewpointNet,
     real: &Tensor,
@@ -74,16 +73,13 @@ pub fn gradient_penalty(
     let x_hat = (fake.detach() + real.detach().sub(&fake.detach())?.broadcast_mul(&eps)?)?;
     let x_hat = Var::from_tensor(&x_hat)?;
     let score = v.forward(x_hat.as_tensor())?.score;
-    let grads = differentiable_backward(&score.sum_all()?)?;
-    let Some(grad) = grads.get(x_hat.as_tensor()) else {
-        candle_core::bail!("gradient penalty: the critic's score does not depend on its input")
-    };
+    let grad = differentiable_input_gradient(&score.sum_all()?, x_hat.as_tensor())?;
     let norm = (grad.sqr()?.flatten_from(1)?.sum(1)? + NORM_EPS)?.sqrt()?;
     (norm - 1.0)?.sqr()?.mean_all()
 }
 
-/// `loss.backward()` whose gradients keep their own graph, so that they can be differentiated
-/// again (the penalty's `grad_x c`); V's fused instance norm + leaky ReLU builds its gradient
+/// The gradient of `loss` with respect to `input`, keeping its own graph so that it can be
+/// differentiated again (the penalty's `grad_x c`); V's fused instance norm + leaky ReLU builds its gradient
 /// from composed ops here ([`fused::with_differentiable_gradients`]).
 ///
 /// candle reads `CANDLE_GRAD_DO_NOT_DETACH` once per thread, at that thread's first backward.
@@ -91,12 +87,23 @@ pub fn gradient_penalty(
 /// workspace's `.cargo/config.toml` set it) the gradients stay differentiable whatever the
 /// calling thread latched. The caller's own backward passes may then detach (see
 /// [`detach_backward_on_this_thread`]).
-pub fn differentiable_backward(loss: &Tensor) -> Result<GradStore> {
-    std::thread::scope(|s| {
-        s.spawn(|| fused::with_differentiable_gradients(|| loss.backward()))
-            .join()
-            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
-    })
+///
+/// Only `input`'s gradient is returned: the convolutions skip their weight gradients here
+/// ([`conv2d::with_input_gradients_only`]), a third of this backward's convolution work.
+pub fn differentiable_input_gradient(loss: &Tensor, input: &Tensor) -> Result<Tensor> {
+    let grads = std::thread::scope(|s| {
+        s.spawn(|| {
+            fused::with_differentiable_gradients(|| {
+                conv2d::with_input_gradients_only(|| loss.backward())
+            })
+        })
+        .join()
+        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+    })?;
+    match grads.get(input) {
+        Some(grad) => Ok(grad.clone()),
+        None => candle_core::bail!("the loss does not depend on the input"),
+    }
 }
 
 /// Latches candle's detaching backward on the calling thread: its later backward passes keep no
@@ -108,7 +115,7 @@ pub fn differentiable_backward(loss: &Tensor) -> Result<GradStore> {
 /// on the small preset `ssv-train bench` peaked at 10.9 GB resident with every backward
 /// keeping its graph and at 3.0 GB with only the penalty's inner one keeping it. Only
 /// [`gradient_penalty`]'s inner backward needs its graph, and it runs on its own thread
-/// ([`differentiable_backward`]).
+/// ([`differentiable_input_gradient`]).
 pub fn detach_backward_on_this_thread() -> Result<()> {
     let x = Var::new(&[1f32], &candle_core::Device::Cpu)?;
     x.as_tensor().sqr()?.sum_all()?.backward()?;

@@ -26,6 +26,36 @@ use candle_nn::{Init, VarBuilder};
 use gemm::Parallelism;
 use rayon::prelude::*;
 use std::borrow::Cow;
+use std::cell::Cell;
+
+thread_local! {
+    static INPUT_GRADIENTS_ONLY: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `backward` (a backward pass on this thread) without the convolutions' weight and
+/// bias gradients, which come out as zeros: for a backward whose only
+/// use is the gradient to the input, such as the gradient penalty's inner one (a third of its
+/// convolution work). Every gradient that is computed is exact, and the result can still be
+/// differentiated with respect to the weights.
+pub fn with_input_gradients_only<R>(backward: impl FnOnce() -> R) -> R {
+    struct Reset(bool);
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            INPUT_GRADIENTS_ONLY.with(|d| d.set(self.0));
+        }
+    }
+    let _reset = Reset(INPUT_GRADIENTS_ONLY.with(|d| d.replace(true)));
+    backward()
+}
+
+/// The gradient `f` of the weight or bias `t`, or zeros inside
+/// [`with_input_gradients_only`] (candle's backward needs a gradient for every tracked input).
+pub(super) fn parameter_gradient(t: &Tensor, f: &dyn Fn() -> Result<Tensor>) -> Result<Tensor> {
+    match INPUT_GRADIENTS_ONLY.with(Cell::get) {
+        true => t.zeros_like(),
+        false => f(),
+    }
+}
 
 /// Stride-1 convolution of `xs` (B, Cin, H, W) with `weight` (Cout, Cin, kh, kw), zero padding
 /// `padding` on every side. Differentiable to any order.
@@ -385,10 +415,14 @@ impl CustomOp2 for ConvOp {
         );
         // Every partial of T(x, w, g) is bilinear in the other two arguments, so the partials of
         // one partial are the remaining two with `grad` in the differentiated slot.
+        let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
+            true => parameter_gradient(t, f).map(Some),
+            false => Ok(None),
+        };
         Ok(match self.kind {
             Kind::Forward => (
                 when(a, &|| dx.apply(grad, b))?,
-                when(b, &|| dw.apply(a, grad))?,
+                weight(b, &|| dw.apply(a, grad))?,
             ),
             Kind::InputGrad => (
                 when(a, &|| fwd.apply(grad, b))?,
@@ -451,7 +485,10 @@ impl CustomOp3 for BiasedConv {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw) = self.0.bwd(x, w, res, grad)?;
-        let db = bias.track_op().then(|| channel_sum(grad)).transpose()?;
+        let db = match bias.track_op() {
+            true => Some(parameter_gradient(bias, &|| channel_sum(grad))?),
+            false => None,
+        };
         Ok((dx, dw, db))
     }
 }

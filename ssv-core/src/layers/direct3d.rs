@@ -17,7 +17,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result,
 use rayon::prelude::*;
 
 use super::bias::{add_in_place, channel_sum};
-use super::conv2d::{direct, weight_grad_group};
+use super::conv2d::{direct, parameter_gradient, weight_grad_group};
 
 /// Whether [`conv3d`] takes this convolution: f32 on a CPU with AVX-512, a cubic kernel and
 /// padding below its size (the input gradient pads by `k - 1 - p`).
@@ -359,10 +359,14 @@ impl CustomOp2 for Conv3dOp {
             self.sibling(Kind::WeightGrad),
         );
         // As in conv2d: each partial of T(x, w, g) is bilinear in the other two arguments.
+        let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
+            true => parameter_gradient(t, f).map(Some),
+            false => Ok(None),
+        };
         Ok(match self.kind {
             Kind::Forward => (
                 when(a, &|| dx.apply(grad, b))?,
-                when(b, &|| dw.apply(a, grad))?,
+                weight(b, &|| dw.apply(a, grad))?,
             ),
             Kind::InputGrad => (
                 when(a, &|| fwd.apply(grad, b))?,
@@ -417,7 +421,10 @@ impl CustomOp3 for BiasedConv3d {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw) = self.0.bwd(x, w, res, grad)?;
-        let db = bias.track_op().then(|| channel_sum(grad)).transpose()?;
+        let db = match bias.track_op() {
+            true => Some(parameter_gradient(bias, &|| channel_sum(grad))?),
+            false => None,
+        };
         Ok((dx, dw, db))
     }
 }
