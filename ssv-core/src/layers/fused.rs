@@ -103,14 +103,6 @@ fn composed_adain_leaky_relu(xs: &Tensor, gamma: &Tensor, beta: &Tensor) -> Resu
     leaky_relu(&z)?.reshape(xs.shape())
 }
 
-/// The gradient of [`instance_norm_leaky_relu`] at `xs` for the output gradient `grad`, as
-/// differentiable composed ops: AdaIN's (see [`composed_adain_grads`]) at gamma 1, beta 0.
-fn composed_backward(xs: &Tensor, grad: &Tensor) -> Result<Tensor> {
-    let planes = (xs.dim(0)?, xs.dim(1)?);
-    let gamma = Tensor::ones(planes, xs.dtype(), xs.device())?;
-    Ok(composed_adain_grads(xs, &gamma, &gamma.zeros_like()?, grad)?.0)
-}
-
 struct InstanceNormLeakyRelu;
 
 impl CustomOp1 for InstanceNormLeakyRelu {
@@ -137,12 +129,12 @@ impl CustomOp1 for InstanceNormLeakyRelu {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        if differentiable_gradients() {
-            composed_backward(arg, grad).map(Some)
-        } else {
-            arg.apply_op2(&grad.contiguous()?, InstanceNormLeakyReluGrad)
-                .map(Some)
-        }
+        let differentiable = differentiable_gradients();
+        arg.apply_op2(
+            &grad.contiguous()?,
+            InstanceNormLeakyReluGrad { differentiable },
+        )
+        .map(Some)
     }
 }
 
@@ -317,11 +309,36 @@ impl CustomOp3 for AdaInLeakyReluGrad {
 }
 
 /// `(x, grad) -> dx` of [`InstanceNormLeakyRelu`], planes in parallel; not differentiable.
-struct InstanceNormLeakyReluGrad;
+/// `dx` of [`instance_norm_leaky_relu`] at `x` for the output gradient `g`. Made inside
+/// [`with_differentiable_gradients`] it can be differentiated once more (the gradient
+/// penalty), by [`InstanceNormLeakyReluGradGrad`]'s fused kernel; otherwise that fails.
+struct InstanceNormLeakyReluGrad {
+    differentiable: bool,
+}
 
 impl CustomOp2 for InstanceNormLeakyReluGrad {
     fn name(&self) -> &'static str {
         "ssv-instance-norm-leaky-relu-grad"
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        g: &Tensor,
+        _res: &Tensor,
+        u: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if !self.differentiable {
+            bail!(
+                "{}: made outside with_differentiable_gradients, it cannot be differentiated",
+                self.name()
+            )
+        }
+        let n = x.elem_count();
+        let both = x.apply_op3(g, &u.contiguous()?, InstanceNormLeakyReluGradGrad)?;
+        let dx = both.narrow(0, 0, n)?.reshape(x.shape())?;
+        let dg = both.narrow(0, n, n)?.reshape(x.shape())?;
+        Ok((Some(dx), Some(dg)))
     }
 
     fn cpu_fwd(
@@ -360,6 +377,109 @@ impl CustomOp2 for InstanceNormLeakyReluGrad {
         };
         Ok((out, l1.shape().clone()))
     }
+}
+
+/// The second derivatives of [`instance_norm_leaky_relu`]: for `dx = J(x) (s * g)` (J the
+/// instance norm's symmetric Jacobian, `s` the leaky ReLU's slopes) and an upstream gradient
+/// `u` of `dx`, the gradients of `<u, dx>` to `g`, `s * J u`, and to `x`,
+/// `x^ (Q / n - P) / (n sigma^2) - (<x^, h> J u + <u, x^> J h) / (n sigma)` per plane of n
+/// values, with `h = s * g`, `P = <u, h> - n mean(u) mean(h)` and `Q = <u, x^> <x^, h>`
+/// (the slopes are piecewise constant). Returns both, flattened and concatenated. Not
+/// differentiable again.
+struct InstanceNormLeakyReluGradGrad;
+
+impl CustomOp3 for InstanceNormLeakyReluGradGrad {
+    fn name(&self) -> &'static str {
+        "ssv-instance-norm-leaky-relu-grad-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let offsets = [l1, l2, l3].map(|l| l.contiguous_offsets());
+        let [Some((x0, x1)), Some((g0, g1)), Some((u0, u1))] = offsets else {
+            bail!("{}: inputs must be contiguous", self.name())
+        };
+        if l1.dims() != l2.dims() || l1.dims() != l3.dims() {
+            bail!(
+                "{}: shapes {:?}, {:?} and {:?}",
+                self.name(),
+                l1.dims(),
+                l2.dims(),
+                l3.dims()
+            )
+        }
+        let plane = l1.dims()[2..].iter().product::<usize>();
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(u)) => {
+                CpuStorage::F32(rayon::scope(|_| {
+                    second_order_planes(&x[x0..x1], &g[g0..g1], &u[u0..u1], plane)
+                }))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(u)) => {
+                CpuStorage::F64(rayon::scope(|_| {
+                    second_order_planes(&x[x0..x1], &g[g0..g1], &u[u0..u1], plane)
+                }))
+            }
+            _ => bail!("{}: f32 or f64 operands of one dtype expected", self.name()),
+        };
+        Ok((out, (2 * l1.shape().elem_count()).into()))
+    }
+}
+
+/// [`InstanceNormLeakyReluGradGrad`]'s kernel: `[d/dx; d/dg]`, planes in parallel, sums in f64.
+fn second_order_planes<T: WithDType>(x: &[T], g: &[T], u: &[T], plane: usize) -> Vec<T> {
+    let n = x.len();
+    let mut out = vec![T::zero(); 2 * n];
+    if plane == 0 {
+        return out;
+    }
+    let (dx, dg) = out.split_at_mut(n);
+    let inv_n = 1.0 / plane as f64;
+    dx.par_chunks_mut(plane)
+        .zip(dg.par_chunks_mut(plane))
+        .zip(
+            x.par_chunks(plane)
+                .zip(g.par_chunks(plane))
+                .zip(u.par_chunks(plane)),
+        )
+        .for_each(|((dx, dg), ((x, g), u))| {
+            let mean = x.iter().map(|v| v.to_f64()).sum::<f64>() * inv_n;
+            let var = x.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() * inv_n;
+            let sigma = (var + EPS).sqrt();
+            let x_hat = |i: usize| (x[i].to_f64() - mean) / sigma;
+            let slope = |xh: f64| if xh > 0.0 { 1.0 } else { SLOPE };
+            let (mut sh, mut sxh, mut su, mut sxu, mut suh) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for i in 0..plane {
+                let xh = x_hat(i);
+                let (h, ui) = (slope(xh) * g[i].to_f64(), u[i].to_f64());
+                sh += h;
+                sxh += xh * h;
+                su += ui;
+                sxu += xh * ui;
+                suh += ui * h;
+            }
+            let p = suh - su * sh * inv_n;
+            let q = sxu * sxh;
+            let scale = (q * inv_n - p) * inv_n / (sigma * sigma);
+            for i in 0..plane {
+                let xh = x_hat(i);
+                let s = slope(xh);
+                let (h, ui) = (s * g[i].to_f64(), u[i].to_f64());
+                // (J v)_i = (v_i - mean(v) - x^_i <x^, v> / n) / sigma
+                let ju = (ui - su * inv_n - xh * sxu * inv_n) / sigma;
+                let jh = (h - sh * inv_n - xh * sxh * inv_n) / sigma;
+                dg[i] = T::from_f64(s * ju);
+                dx[i] = T::from_f64(xh * scale - (sxh * ju + sxu * jh) * inv_n / sigma);
+            }
+        });
+    out
 }
 
 /// The per-plane affine map applied after normalising: none (instance norm), or AdaIN's
@@ -710,6 +830,38 @@ mod tests {
         })?;
         let grads = g.sqr()?.sum_all()?.backward()?;
         Ok(grads.get(x.as_tensor()).unwrap().clone())
+    }
+
+    /// The penalty's second backward reaches the weights through the upstream gradient `g`
+    /// too: `sum(grad_x <c w, f(x)>^2)` differentiated to `x` and to `w`, fused against
+    /// composed (f64), and the fused f32 kernel against the f64 one.
+    #[test]
+    fn double_backward_reaches_the_upstream_gradient() {
+        let shape = [2, 3, 5, 4];
+        let n: usize = shape.iter().product();
+        let c = tensor(&values(n, 23), &shape);
+        let run = |f: fn(&Tensor) -> Result<Tensor>, dtype: DType| {
+            let x =
+                Var::from_tensor(&tensor(&values(n, 24), &shape).to_dtype(dtype).unwrap()).unwrap();
+            let w =
+                Var::from_tensor(&tensor(&values(n, 25), &shape).to_dtype(dtype).unwrap()).unwrap();
+            let c = c.to_dtype(dtype).unwrap();
+            let g = with_differentiable_gradients(|| {
+                let loss = f(x.as_tensor())?.mul(&c.mul(w.as_tensor())?)?.sum_all()?;
+                Ok::<_, candle_core::Error>(loss.backward()?.get(x.as_tensor()).unwrap().clone())
+            })
+            .unwrap();
+            let grads = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let get = |v: &Var| flat(grads.get(v.as_tensor()).unwrap());
+            (get(&x), get(&w))
+        };
+        let (want_x, want_w) = run(composed, DType::F64);
+        let (got_x, got_w) = run(instance_norm_leaky_relu, DType::F64);
+        assert_close(&got_x, &want_x, 1e-10, "d penalty / dx");
+        assert_close(&got_w, &want_w, 1e-10, "d penalty / dw");
+        let (x32, w32) = run(instance_norm_leaky_relu, DType::F32);
+        assert_close(&x32, &got_x, 1e-4, "f32 d penalty / dx");
+        assert_close(&w32, &got_w, 1e-4, "f32 d penalty / dw");
     }
 
     #[test]
