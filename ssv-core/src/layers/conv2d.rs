@@ -1214,7 +1214,7 @@ fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
     let offsets: Vec<usize> = (0..g.c_in)
         .flat_map(|c| (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hp + i) * wp + j)))
         .collect();
-    let per_group = weight_grad_group(len, g.c_out);
+    let per_group = weight_grad_group(len);
     let threads = rayon::current_num_threads().clamp(1, g.batch);
     let partials: Vec<Vec<T>> = (0..threads)
         .into_par_iter()
@@ -1259,18 +1259,12 @@ fn weight_grad_direct<T: Elem>(g: &Geom, x: &[T], grad: &[T]) -> Vec<T> {
     dw
 }
 
-/// How many images of `len` positions (on the padded-width grid) and `rows` gradient rows
-/// each a direct weight-gradient call should take: enough positions to amortise the
-/// horizontal sums (about 8 of the kernel's 16-wide steps each), few enough images for their
-/// gradient rows (256 KiB, a quarter of Zen 4's L2) to stay in L2 while every block of source
-/// rows passes over them.
-pub(super) fn weight_grad_group(len: usize, rows: usize) -> usize {
+/// How many images of `len` positions (on the padded-width grid) each direct weight-gradient
+/// call should take: enough positions (2048) to amortise the horizontal sums, which cost about
+/// 8 of the kernel's 16-wide steps each.
+pub(super) fn weight_grad_group(len: usize) -> usize {
     const POSITIONS: usize = 2048;
-    const GRADIENT_FLOATS: usize = 64 * 1024;
-    POSITIONS
-        .div_ceil(len.max(1))
-        .min(GRADIENT_FLOATS / (rows * len).max(1))
-        .max(1)
+    POSITIONS.div_ceil(len.max(1)).max(1)
 }
 
 /// A direct-convolution kernel for f32 on AVX-512: the GEMM `dst = W * X` where row k of X is
@@ -1417,10 +1411,11 @@ pub(super) mod direct {
             );
         }
         let (full_rows, full_taps) = (rows - rows % DW_ROWS, k - k % DW_TAPS);
-        // The source rows of one block of offsets serve every block of gradient rows while
-        // they are in L1; the gradient rows of the group come again from L2.
-        for kk in (0..k).step_by(DW_TAPS) {
-            for r in (0..rows).step_by(DW_ROWS) {
+        // A block of gradient rows stays in L1 while every block of offsets passes over it:
+        // the source is re-read rows / 4 times, where the other order re-read the gradient
+        // 9 Cin / 6 times (measured faster on every V and S layer, `layers3d`/`conv` benches).
+        for r in (0..rows).step_by(DW_ROWS) {
+            for kk in (0..k).step_by(DW_TAPS) {
                 // SAFETY: AVX-512 is present, and every read is inside src and g (asserted
                 // for every image, offset and row); the writes are to dw's (r.., kk..) block.
                 unsafe {

@@ -231,7 +231,7 @@ fn weight_grad(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
     );
     let (offsets, k) = (g.offsets(), g.c_in * g.taps());
     let len = (oh - 1) * wp + ow;
-    let per_group = weight_grad_group(len, g.c_out);
+    let per_group = weight_grad_group(len);
     let threads = rayon::current_num_threads().clamp(1, g.batch);
     let partials: Vec<Vec<f32>> = (0..threads)
         .into_par_iter()
