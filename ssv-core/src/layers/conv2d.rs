@@ -48,13 +48,26 @@ pub fn with_input_gradients_only<R>(backward: impl FnOnce() -> R) -> R {
     backward()
 }
 
-/// The gradient `f` of the weight or bias `t`, or zeros inside
+/// The gradient `f` of the weight or bias `t` for the incoming gradient `grad`, or zeros inside
 /// [`with_input_gradients_only`] (candle's backward needs a gradient for every tracked input).
-pub(super) fn parameter_gradient(t: &Tensor, f: &dyn Fn() -> Result<Tensor>) -> Result<Tensor> {
-    match INPUT_GRADIENTS_ONLY.with(Cell::get) {
-        true => t.zeros_like(),
-        false => f(),
+///
+/// A variable's gradient is computed from the forward activations, so it would keep their
+/// graph alive; when `grad` carries no graph (candle's detaching backward) it is detached, as
+/// candle's own ops leave it.
+pub(super) fn parameter_gradient(
+    t: &Tensor,
+    grad: &Tensor,
+    f: &dyn Fn() -> Result<Tensor>,
+) -> Result<Tensor> {
+    if INPUT_GRADIENTS_ONLY.with(Cell::get) {
+        return t.zeros_like();
     }
+    let g = f()?;
+    Ok(if t.is_variable() && !grad.track_op() {
+        g.detach()
+    } else {
+        g
+    })
 }
 
 /// Stride-1 convolution of `xs` (B, Cin, H, W) with `weight` (Cout, Cin, kh, kw), zero padding
@@ -69,6 +82,19 @@ pub fn conv2d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
 pub fn conv2d_with_bias(
     xs: &Tensor,
     weight: &Tensor,
+    bias: &Tensor,
+    padding: usize,
+) -> Result<Tensor> {
+    scaled_conv2d_with_bias(xs, weight, 1.0, bias, padding)
+}
+
+/// [`conv2d_with_bias`] with the weight `scale * weight`, the scale applied inside the op (to
+/// its copy of the weight, or to the weight gradient): the equalized learning rate without a
+/// weight-sized `scale * weight` node, and its gradient, in every forward pass.
+pub fn scaled_conv2d_with_bias(
+    xs: &Tensor,
+    weight: &Tensor,
+    scale: f64,
     bias: &Tensor,
     padding: usize,
 ) -> Result<Tensor> {
@@ -87,11 +113,14 @@ pub fn conv2d_with_bias(
         && xs.dtype() == weight.dtype()
         && xs.dtype() == bias.dtype();
     if fast {
-        let op = BiasedConv(ConvOp::new(Kind::Forward, padding, Conv2dAlgo::Auto));
+        let op = ConvOp {
+            scale,
+            ..ConvOp::new(Kind::Forward, padding, Conv2dAlgo::Auto)
+        };
         xs.contiguous()?
-            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, BiasedConv(op))
     } else {
-        conv2d(xs, weight, padding)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)
+        conv2d(xs, &(weight * scale)?, padding)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)
     }
 }
 
@@ -277,6 +306,8 @@ struct ConvOp {
     kind: Kind,
     padding: usize,
     algo: Conv2dAlgo,
+    /// The weight's factor: every kind computes its partial of `scale * T(x, w, g)`.
+    scale: f64,
 }
 
 impl ConvOp {
@@ -285,6 +316,7 @@ impl ConvOp {
             kind,
             padding,
             algo,
+            scale: 1.0,
         }
     }
 
@@ -338,6 +370,17 @@ impl ConvOp {
 
     fn run_on_worker<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
         let path = self.path::<T>(g);
+        let scale = T::from_f64(self.scale);
+        let scaled: Vec<T>;
+        // The weight (operand b of the forward pass and of the input gradient) is small: scale a
+        // copy of it; the weight gradient is scaled on the way out.
+        let b = match self.kind {
+            Kind::Forward | Kind::InputGrad if self.scale != 1.0 => {
+                scaled = b.iter().map(|&v| v * scale).collect();
+                &scaled[..]
+            }
+            _ => b,
+        };
         if g.batch == 0 {
             // An empty batch: no images to convolve, and a zero weight gradient.
             let shape: Shape = match self.kind {
@@ -356,10 +399,13 @@ impl ConvOp {
                 input_grad_cpu(g, a, b, path),
                 (g.batch, g.c_in, g.h, g.w).into(),
             ),
-            Kind::WeightGrad => (
-                weight_grad_cpu(g, a, b, path),
-                (g.c_out, g.c_in, g.kh, g.kw).into(),
-            ),
+            Kind::WeightGrad => {
+                let mut dw = weight_grad_cpu(g, a, b, path);
+                if self.scale != 1.0 {
+                    dw.iter_mut().for_each(|v| *v *= scale);
+                }
+                (dw, (g.c_out, g.c_in, g.kh, g.kw).into())
+            }
         }
     }
 }
@@ -416,7 +462,7 @@ impl CustomOp2 for ConvOp {
         // Every partial of T(x, w, g) is bilinear in the other two arguments, so the partials of
         // one partial are the remaining two with `grad` in the differentiated slot.
         let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
-            true => parameter_gradient(t, f).map(Some),
+            true => parameter_gradient(t, grad, f).map(Some),
             false => Ok(None),
         };
         Ok(match self.kind {
@@ -426,7 +472,7 @@ impl CustomOp2 for ConvOp {
             ),
             Kind::InputGrad => (
                 when(a, &|| fwd.apply(grad, b))?,
-                when(b, &|| dw.apply(grad, a))?,
+                weight(b, &|| dw.apply(grad, a))?,
             ),
             Kind::WeightGrad => (
                 when(a, &|| dx.apply(b, grad))?,
@@ -486,7 +532,7 @@ impl CustomOp3 for BiasedConv {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw) = self.0.bwd(x, w, res, grad)?;
         let db = match bias.track_op() {
-            true => Some(parameter_gradient(bias, &|| channel_sum(grad))?),
+            true => Some(parameter_gradient(bias, grad, &|| channel_sum(grad))?),
             false => None,
         };
         Ok((dx, dw, db))
@@ -1689,8 +1735,7 @@ impl EqualConv2d {
 
 impl Module for EqualConv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let w = (&self.weight * self.scale)?;
-        conv2d_with_bias(xs, &w, &self.bias, self.padding)
+        scaled_conv2d_with_bias(xs, &self.weight, self.scale, &self.bias, self.padding)
     }
 }
 
@@ -2147,10 +2192,17 @@ pub(crate) mod tests {
             values(co, 63),
         );
         let r = tensor(&values(b * co * h * w, 64), &[b, co, h, w]);
-        // penalty = ||dL/dx||^2 + ||dL/db||^2 with L = sum(r * conv(x, w, bias)^2): the bias
+        // The equalized-learning-rate scale inside the op: its forward against the scaled
+        // weight's, then its gradients below.
+        let scale = 0.7;
+        let (xt, wt, bt) = (tensor(&x0, &xs), tensor(&w0, &ws), tensor(&b0, &bs));
+        let want = conv2d_with_bias(&xt, &(&wt * scale).unwrap(), &bt, p).unwrap();
+        let got = scaled_conv2d_with_bias(&xt, &wt, scale, &bt, p).unwrap();
+        assert_close(&flat(&got), &flat(&want), 1e-14, "scaled forward");
+        // penalty = ||dL/dx||^2 + ||dL/db||^2 with L = sum(r * conv(x, s w, bias)^2): the bias
         // reaches both through y, and dL/db through the channel sum.
         let penalty = |x: &Var, w: &Var, bias: &Var| -> Tensor {
-            let y = conv2d_with_bias(x, w, bias, p).unwrap();
+            let y = scaled_conv2d_with_bias(x, w, scale, bias, p).unwrap();
             let loss = y.sqr().unwrap().mul(&r).unwrap().sum_all().unwrap();
             let g = loss.backward().unwrap();
             let gx = g.get(x).unwrap().sqr().unwrap().sum_all().unwrap();

@@ -15,7 +15,7 @@ use super::conv2d::{conv2d, conv2d_with_bias};
 /// (B, Cin, D, H, W) * (Cout, Cin, kd, kh, kw), zero padding `padding` on every side, stride 1
 /// (PyTorch `F.conv3d` cross-correlation). Differentiable as far as [`conv2d`] is.
 pub fn conv3d(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
-    conv3d_impl(xs, weight, None, padding)
+    conv3d_impl(xs, weight, 1.0, None, padding)
 }
 
 /// [`conv3d`] plus `bias` (Cout) on every output channel, added by the 2D convolution op (see
@@ -26,12 +26,25 @@ pub fn conv3d_with_bias(
     bias: &Tensor,
     padding: usize,
 ) -> Result<Tensor> {
-    conv3d_impl(xs, weight, Some(bias), padding)
+    conv3d_impl(xs, weight, 1.0, Some(bias), padding)
+}
+
+/// [`conv3d_with_bias`] with the weight `scale * weight`, the scale applied inside the op where
+/// the direct kernels run (see conv2d's `scaled_conv2d_with_bias`).
+pub fn scaled_conv3d_with_bias(
+    xs: &Tensor,
+    weight: &Tensor,
+    scale: f64,
+    bias: &Tensor,
+    padding: usize,
+) -> Result<Tensor> {
+    conv3d_impl(xs, weight, scale, Some(bias), padding)
 }
 
 fn conv3d_impl(
     xs: &Tensor,
     weight: &Tensor,
+    scale: f64,
     bias: Option<&Tensor>,
     padding: usize,
 ) -> Result<Tensor> {
@@ -39,8 +52,15 @@ fn conv3d_impl(
     let (cout, wcin, kd, kh, kw) = weight.dims5()?;
     #[cfg(target_arch = "x86_64")]
     if super::direct3d::supports(xs, weight, padding) && wcin == cin {
-        return super::direct3d::conv3d(xs, weight, bias, padding);
+        return super::direct3d::conv3d(xs, weight, scale, bias, padding);
     }
+    let scaled;
+    let weight = if scale == 1.0 {
+        weight
+    } else {
+        scaled = (weight * scale)?;
+        &scaled
+    };
     if wcin != cin {
         bail!("conv3d: input has {cin} channels but the weight expects {wcin}");
     }
@@ -115,8 +135,7 @@ impl EqualConv3d {
 
 impl Module for EqualConv3d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let w = (&self.weight * self.scale)?;
-        conv3d_with_bias(xs, &w, &self.bias, self.padding)
+        scaled_conv3d_with_bias(xs, &self.weight, self.scale, &self.bias, self.padding)
     }
 }
 

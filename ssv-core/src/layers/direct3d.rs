@@ -31,17 +31,20 @@ pub(super) fn supports(xs: &Tensor, weight: &Tensor, padding: usize) -> bool {
         && direct::available()
 }
 
-/// (B, Cin, D, H, W) * (Cout, Cin, k, k, k) (+ bias (Cout)), zero padding `padding`, for
-/// inputs [`supports`] accepts.
+/// (B, Cin, D, H, W) * scale (Cout, Cin, k, k, k) (+ bias (Cout)), zero padding `padding`,
+/// for inputs [`supports`] accepts; the scale is applied inside the op (see conv2d's
+/// `scaled_conv2d_with_bias`).
 pub(super) fn conv3d(
     xs: &Tensor,
     weight: &Tensor,
+    scale: f64,
     bias: Option<&Tensor>,
     padding: usize,
 ) -> Result<Tensor> {
     let op = Conv3dOp {
         kind: Kind::Forward,
         padding,
+        scale,
     };
     let (xs, weight) = (xs.contiguous()?, weight.contiguous()?);
     match bias {
@@ -283,6 +286,8 @@ enum Kind {
 struct Conv3dOp {
     kind: Kind,
     padding: usize,
+    /// The weight's factor: every kind computes its partial of `scale * T(x, w, g)`.
+    scale: f64,
 }
 
 impl Conv3dOp {
@@ -298,13 +303,26 @@ impl Conv3dOp {
         let g = Geom::new(self.kind, l1.dims(), l2.dims(), self.padding)?;
         let ([d, h, w], [od, oh, ow]) = (g.size, g.out());
         let (a, b) = (contiguous(a, l1)?, contiguous(b, l2)?);
+        let scale = self.scale as f32;
+        let scaled: Vec<f32>;
+        let b = match self.kind {
+            Kind::Forward | Kind::InputGrad if self.scale != 1.0 => {
+                scaled = b.iter().map(|&v| v * scale).collect();
+                &scaled[..]
+            }
+            _ => b,
+        };
         // One hand-over to the thread pool for the whole op (see conv2d's `ConvOp::run`).
         Ok(rayon::scope(|_| match self.kind {
             Kind::Forward => (forward(&g, a, b), (g.batch, g.c_out, od, oh, ow).into()),
             Kind::InputGrad => (input_grad(&g, a, b), (g.batch, g.c_in, d, h, w).into()),
             Kind::WeightGrad => {
                 let k = g.k;
-                (weight_grad(&g, a, b), (g.c_out, g.c_in, k, k, k).into())
+                let mut dw = weight_grad(&g, a, b);
+                if self.scale != 1.0 {
+                    dw.iter_mut().for_each(|v| *v *= scale);
+                }
+                (dw, (g.c_out, g.c_in, k, k, k).into())
             }
         }))
     }
@@ -360,7 +378,7 @@ impl CustomOp2 for Conv3dOp {
         );
         // As in conv2d: each partial of T(x, w, g) is bilinear in the other two arguments.
         let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
-            true => parameter_gradient(t, f).map(Some),
+            true => parameter_gradient(t, grad, f).map(Some),
             false => Ok(None),
         };
         Ok(match self.kind {
@@ -370,7 +388,7 @@ impl CustomOp2 for Conv3dOp {
             ),
             Kind::InputGrad => (
                 when(a, &|| fwd.apply(grad, b))?,
-                when(b, &|| dw.apply(grad, a))?,
+                weight(b, &|| dw.apply(grad, a))?,
             ),
             Kind::WeightGrad => (
                 when(a, &|| dx.apply(b, grad))?,
@@ -422,7 +440,7 @@ impl CustomOp3 for BiasedConv3d {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw) = self.0.bwd(x, w, res, grad)?;
         let db = match bias.track_op() {
-            true => Some(parameter_gradient(bias, &|| channel_sum(grad))?),
+            true => Some(parameter_gradient(bias, grad, &|| channel_sum(grad))?),
             false => None,
         };
         Ok((dx, dw, db))
@@ -433,7 +451,7 @@ impl CustomOp3 for BiasedConv3d {
 mod tests {
     use super::*;
     use crate::layers::conv2d::tests::{assert_close, flat, in_pool, tensor, values};
-    use crate::layers::conv3d::{conv3d as conv3d_any, conv3d_with_bias};
+    use crate::layers::conv3d::{conv3d as conv3d_any, scaled_conv3d_with_bias};
     use candle_core::Var;
 
     /// The direct path (f32) against the stacked-taps formulation in f64 (itself checked
@@ -475,7 +493,9 @@ mod tests {
                         .to_dtype(dtype)
                         .unwrap();
                     in_pool(threads, || {
-                        let y = conv3d_with_bias(&x, &w, &bias, p)?;
+                        // The equalized-LR scale: inside the op on the direct path, a scaled
+                        // weight on the stacked one.
+                        let y = scaled_conv3d_with_bias(&x, &w, 0.7, &bias, p)?;
                         let g = y.mul(&r)?.sum_all()?.backward()?;
                         let (gx, gw, gb) = (
                             g.get(&x).unwrap(),
