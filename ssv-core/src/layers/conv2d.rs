@@ -38,14 +38,23 @@ thread_local! {
 /// convolution work). Every gradient that is computed is exact, and the result can still be
 /// differentiated with respect to the weights.
 pub fn with_input_gradients_only<R>(backward: impl FnOnce() -> R) -> R {
-    struct Reset(bool);
+    with_flag_set(&INPUT_GRADIENTS_ONLY, backward)
+}
+
+/// Runs `f` with the thread-local `flag` set, restoring its previous value afterwards (also
+/// on a panic), so that such scopes nest.
+pub(super) fn with_flag_set<R>(
+    flag: &'static std::thread::LocalKey<Cell<bool>>,
+    f: impl FnOnce() -> R,
+) -> R {
+    struct Reset(&'static std::thread::LocalKey<Cell<bool>>, bool);
     impl Drop for Reset {
         fn drop(&mut self) {
-            INPUT_GRADIENTS_ONLY.with(|d| d.set(self.0));
+            self.0.with(|d| d.set(self.1));
         }
     }
-    let _reset = Reset(INPUT_GRADIENTS_ONLY.with(|d| d.replace(true)));
-    backward()
+    let _reset = Reset(flag, flag.with(|d| d.replace(true)));
+    f()
 }
 
 /// The gradient `f` of the weight or bias `t` for the incoming gradient `grad`, or zeros inside
@@ -54,11 +63,7 @@ pub fn with_input_gradients_only<R>(backward: impl FnOnce() -> R) -> R {
 /// A variable's gradient is computed from the forward activations, so it would keep their
 /// graph alive; when `grad` carries no graph (candle's detaching backward) it is detached, as
 /// candle's own ops leave it.
-pub(super) fn parameter_gradient(
-    t: &Tensor,
-    grad: &Tensor,
-    f: &dyn Fn() -> Result<Tensor>,
-) -> Result<Tensor> {
+fn parameter_gradient(t: &Tensor, grad: &Tensor, f: &dyn Fn() -> Result<Tensor>) -> Result<Tensor> {
     if INPUT_GRADIENTS_ONLY.with(Cell::get) {
         return t.zeros_like();
     }
@@ -291,14 +296,68 @@ impl Geom {
     }
 }
 
+/// Which partial of the trilinear form `T(x, w, g) = <conv(x, w), g>` a convolution op
+/// computes (conv2d's and direct3d's ops share it).
 #[derive(Debug, Clone, Copy)]
-enum Kind {
+pub(super) enum Kind {
     /// (x, w) -> y
     Forward,
     /// (g, w) -> dT/dx
     InputGrad,
     /// (x, g) -> dT/dw
     WeightGrad,
+}
+
+impl Kind {
+    /// The backward of this kind's op on (a, b) for its output gradient `grad`, with
+    /// `apply(kind, lhs, rhs)` running the same convolution's op of another kind. Every partial
+    /// of T is bilinear in the other two arguments, so the partials of one partial are the
+    /// remaining two with `grad` in the differentiated slot. A leaf constant (the input image, a
+    /// frozen weight) gets no gradient, and skips its kernels.
+    pub(super) fn backward(
+        self,
+        a: &Tensor,
+        b: &Tensor,
+        grad: &Tensor,
+        apply: &dyn Fn(Kind, &Tensor, &Tensor) -> Result<Tensor>,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let when = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| t.track_op().then(f).transpose();
+        let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
+            true => parameter_gradient(t, grad, f).map(Some),
+            false => Ok(None),
+        };
+        use Kind::{Forward, InputGrad, WeightGrad};
+        Ok(match self {
+            Forward => (
+                when(a, &|| apply(InputGrad, grad, b))?,
+                weight(b, &|| apply(WeightGrad, a, grad))?,
+            ),
+            InputGrad => (
+                when(a, &|| apply(Forward, grad, b))?,
+                weight(b, &|| apply(WeightGrad, grad, a))?,
+            ),
+            WeightGrad => (
+                when(a, &|| apply(InputGrad, b, grad))?,
+                when(b, &|| apply(Forward, a, grad))?,
+            ),
+        })
+    }
+}
+
+/// The backward of a biased forward convolution `conv(x, w) + bias`: `forward`'s op's
+/// gradients and the bias's, a channel sum of `grad`.
+pub(super) fn biased_backward(
+    forward: &impl CustomOp2,
+    (x, w, bias): (&Tensor, &Tensor, &Tensor),
+    res: &Tensor,
+    grad: &Tensor,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (dx, dw) = forward.bwd(x, w, res, grad)?;
+    let db = match bias.track_op() {
+        true => Some(parameter_gradient(bias, grad, &|| channel_sum(grad))?),
+        false => None,
+    };
+    Ok((dx, dw, db))
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -452,33 +511,8 @@ impl CustomOp2 for ConvOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        // A leaf constant (the input image, a frozen weight) needs no gradient: skip its gemms.
-        let when = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| t.track_op().then(f).transpose();
-        let (fwd, dx, dw) = (
-            self.sibling(Kind::Forward),
-            self.sibling(Kind::InputGrad),
-            self.sibling(Kind::WeightGrad),
-        );
-        // Every partial of T(x, w, g) is bilinear in the other two arguments, so the partials of
-        // one partial are the remaining two with `grad` in the differentiated slot.
-        let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
-            true => parameter_gradient(t, grad, f).map(Some),
-            false => Ok(None),
-        };
-        Ok(match self.kind {
-            Kind::Forward => (
-                when(a, &|| dx.apply(grad, b))?,
-                weight(b, &|| dw.apply(a, grad))?,
-            ),
-            Kind::InputGrad => (
-                when(a, &|| fwd.apply(grad, b))?,
-                weight(b, &|| dw.apply(grad, a))?,
-            ),
-            Kind::WeightGrad => (
-                when(a, &|| dx.apply(b, grad))?,
-                when(b, &|| fwd.apply(a, grad))?,
-            ),
-        })
+        self.kind
+            .backward(a, b, grad, &|kind, l, r| self.sibling(kind).apply(l, r))
     }
 }
 
@@ -530,12 +564,7 @@ impl CustomOp3 for BiasedConv {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = self.0.bwd(x, w, res, grad)?;
-        let db = match bias.track_op() {
-            true => Some(parameter_gradient(bias, grad, &|| channel_sum(grad))?),
-            false => None,
-        };
-        Ok((dx, dw, db))
+        biased_backward(&self.0, (x, w, bias), res, grad)
     }
 }
 

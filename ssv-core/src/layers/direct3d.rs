@@ -16,8 +16,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::bias::{add_in_place, channel_sum};
-use super::conv2d::{direct, parameter_gradient, weight_grad_group};
+use super::bias::add_in_place;
+use super::conv2d::{biased_backward, direct, weight_grad_group, Kind};
 
 /// Whether [`conv3d`] takes this convolution: f32 on a CPU with AVX-512, a cubic kernel and
 /// padding below its size (the input gradient pads by `k - 1 - p`).
@@ -273,16 +273,6 @@ fn weight_grad(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
 }
 
 #[derive(Debug, Clone, Copy)]
-enum Kind {
-    /// (x, w) -> y
-    Forward,
-    /// (g, w) -> dT/dx
-    InputGrad,
-    /// (x, g) -> dT/dw
-    WeightGrad,
-}
-
-#[derive(Debug, Clone, Copy)]
 struct Conv3dOp {
     kind: Kind,
     padding: usize,
@@ -370,31 +360,8 @@ impl CustomOp2 for Conv3dOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let when = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| t.track_op().then(f).transpose();
-        let (fwd, dx, dw) = (
-            self.sibling(Kind::Forward),
-            self.sibling(Kind::InputGrad),
-            self.sibling(Kind::WeightGrad),
-        );
-        // As in conv2d: each partial of T(x, w, g) is bilinear in the other two arguments.
-        let weight = |t: &Tensor, f: &dyn Fn() -> Result<Tensor>| match t.track_op() {
-            true => parameter_gradient(t, grad, f).map(Some),
-            false => Ok(None),
-        };
-        Ok(match self.kind {
-            Kind::Forward => (
-                when(a, &|| dx.apply(grad, b))?,
-                weight(b, &|| dw.apply(a, grad))?,
-            ),
-            Kind::InputGrad => (
-                when(a, &|| fwd.apply(grad, b))?,
-                weight(b, &|| dw.apply(grad, a))?,
-            ),
-            Kind::WeightGrad => (
-                when(a, &|| dx.apply(b, grad))?,
-                when(b, &|| fwd.apply(a, grad))?,
-            ),
-        })
+        self.kind
+            .backward(a, b, grad, &|kind, l, r| self.sibling(kind).apply(l, r))
     }
 }
 
@@ -438,12 +405,7 @@ impl CustomOp3 for BiasedConv3d {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = self.0.bwd(x, w, res, grad)?;
-        let db = match bias.track_op() {
-            true => Some(parameter_gradient(bias, grad, &|| channel_sum(grad))?),
-            false => None,
-        };
-        Ok((dx, dw, db))
+        biased_backward(&self.0, (x, w, bias), res, grad)
     }
 }
 

@@ -17,7 +17,7 @@ use std::cell::Cell;
 use std::mem::MaybeUninit;
 
 use super::activation::leaky_relu;
-use super::conv2d::FoldedConv2d;
+use super::conv2d::{with_flag_set, FoldedConv2d};
 use super::norm::{instance_norm, EPS};
 
 const SLOPE: f64 = 0.2;
@@ -31,14 +31,7 @@ thread_local! {
 /// gradient penalty's `grad_x`). Elsewhere the fused backward kernels run, and differentiating
 /// their result fails loudly rather than silently.
 pub fn with_differentiable_gradients<R>(backward: impl FnOnce() -> R) -> R {
-    struct Reset(bool);
-    impl Drop for Reset {
-        fn drop(&mut self) {
-            DIFFERENTIABLE.with(|d| d.set(self.0));
-        }
-    }
-    let _reset = Reset(DIFFERENTIABLE.with(|d| d.replace(true)));
-    backward()
+    with_flag_set(&DIFFERENTIABLE, backward)
 }
 
 fn differentiable_gradients() -> bool {
