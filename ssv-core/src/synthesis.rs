@@ -19,7 +19,8 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::config::SConfig;
 use crate::layers::{
-    bilinear, leaky_relu, norm, rotate, trilinear, AdaIn, EqualConv2d, EqualConv3d, EqualLinear,
+    bilinear, leaky_relu, norm, rotate, trilinear, AdaIn, ConvBeforeNorm, EqualConv2d, EqualConv3d,
+    EqualLinear,
 };
 
 /// The mapping MLP shared by both style halves (its learning rate is 0.01x the rest: the
@@ -57,14 +58,15 @@ struct StyledBlock<C> {
     adain2: AdaIn,
 }
 
-impl<C: Module> StyledBlock<C> {
+impl<C: ConvBeforeNorm> StyledBlock<C> {
     fn forward(&self, xs: &Tensor, w: &Tensor) -> Result<Tensor> {
         let xs = match &self.conv1 {
-            Some(conv) => xs.apply(conv)?,
+            Some(conv) => conv.forward_before_norm(xs)?,
             None => xs.clone(),
         };
         let xs = self.adain1.forward_leaky_relu(&xs, w)?;
-        self.adain2.forward_leaky_relu(&xs.apply(&self.conv2)?, w)
+        self.adain2
+            .forward_leaky_relu(&self.conv2.forward_before_norm(&xs)?, w)
     }
 }
 

@@ -23,7 +23,7 @@ use candle_nn::VarBuilder;
 
 use crate::config::VConfig;
 use crate::layers::conv2d::FoldedConv2d;
-use crate::layers::{bilinear, fused, leaky_relu, norm, EqualConv2d, EqualLinear};
+use crate::layers::{bilinear, fused, leaky_relu, norm, ConvBeforeNorm, EqualConv2d, EqualLinear};
 use crate::viewpoint::{AngleHead, ViewpointHeads};
 
 /// Everything V predicts for a batch.
@@ -58,7 +58,8 @@ impl ConvBlock {
     }
 
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        norm_act(&norm_act(&xs.apply(&self.conv1)?)?.apply(&self.conv2)?)
+        let xs = norm_act(&self.conv1.forward_before_norm(xs)?)?;
+        norm_act(&self.conv2.forward_before_norm(&xs)?)
     }
 
     fn folded(&self) -> Result<[FoldedConv2d; 2]> {
@@ -83,7 +84,8 @@ impl FinalBlock {
 
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let xs = norm::minibatch_stddev(xs, false)?;
-        leaky_relu(&norm_act(&xs.apply(&self.conv1)?)?.apply(&self.conv2)?)?.flatten_from(1)
+        leaky_relu(&norm_act(&self.conv1.forward_before_norm(&xs)?)?.apply(&self.conv2)?)?
+            .flatten_from(1)
     }
 }
 

@@ -121,6 +121,62 @@ fn prediction_is_batch_invariant_and_equals_training_graph_on_one_image() {
     assert!(max_abs_diff(&trained.score, &together.score) > 1e-6);
 }
 
+/// `ckpt` with every bias whose name matches `pick` set to random values.
+fn with_random_biases(ckpt: &Checkpoint, pick: impl Fn(&str) -> bool) -> Checkpoint {
+    let mut tensors = ckpt.tensors.clone();
+    for (i, (name, t)) in tensors.iter_mut().enumerate() {
+        if name.ends_with(".bias") && pick(name) {
+            *t = uniform(t.dims(), 100 + i as u64);
+        }
+    }
+    Checkpoint::new(ckpt.config.clone(), tensors)
+}
+
+#[test]
+fn biases_before_instance_norms_cancel_and_the_others_do_not() {
+    // The training graphs leave out the biases of convolutions that feed an (adaptive)
+    // instance norm (`ConvBeforeNorm`); the inference graph adds every bias.
+    let cfg = ModelConfig::tiny();
+    let ckpt = random_checkpoint(&cfg, true);
+    let v = with_random_biases(&ckpt, |_| true).viewpoint_net().unwrap();
+    let frozen = v.clone().freeze().unwrap();
+    let one = images(1, 32, 5);
+    let (trained, predicted) = (v.forward(&one).unwrap(), frozen.predict(&one).unwrap());
+    for (a, b) in [
+        (&trained.score, &predicted.score),
+        (&trained.style, &predicted.style),
+        (&trained.heads.tilt.log_ccss, &predicted.heads.tilt.log_ccss),
+    ] {
+        assert!(max_abs_diff(a, b) < 1e-5, "{}", max_abs_diff(a, b));
+    }
+
+    let rot = ssv_core::rotation::rotation_matrices(
+        &Tensor::new(&[[0.3f32, -0.2, 0.1]], &Device::Cpu).unwrap(),
+    )
+    .unwrap();
+    let style = uniform(&[1, cfg.v.style_dim], 6);
+    let render = |c: &Checkpoint| {
+        c.synthesis_net(prefix::S)
+            .unwrap()
+            .forward(&rot, &style)
+            .unwrap()
+    };
+    let base = render(&ckpt);
+    let styled_convs = |n: &str| n.contains(".blocks3d.") || n.contains(".blocks2d.");
+    let cancelled = render(&with_random_biases(&ckpt, |n| {
+        styled_convs(n) && n.contains(".conv")
+    }));
+    assert!(max_abs_diff(&base, &cancelled) < 1e-5);
+    // The biases that do count: post-rotation convs and AdaIN's style linears.
+    for pick in [
+        &(|n: &str| n.contains(".post_rotation.")) as &dyn Fn(&str) -> bool,
+        &|n: &str| n.contains(".adain"),
+    ] {
+        let changed = render(&with_random_biases(&ckpt, pick));
+        assert!(max_abs_diff(&base, &changed) > 1e-3);
+    }
+}
+
 /// Wide enough for the frozen net to run its 8x8 block by Winograd at batch 4 (and its 4x4
 /// layer at batch 16), at a size that still builds in milliseconds.
 fn winograd_sized() -> ModelConfig {

@@ -137,6 +137,22 @@ pub fn conv2d_with_algo(
     padding: usize,
     algo: Conv2dAlgo,
 ) -> Result<Tensor> {
+    scaled_conv2d_with_algo(xs, weight, 1.0, padding, algo)
+}
+
+/// [`conv2d`] with the weight `scale * weight`, the scale applied inside the op as in
+/// [`scaled_conv2d_with_bias`].
+pub fn scaled_conv2d(xs: &Tensor, weight: &Tensor, scale: f64, padding: usize) -> Result<Tensor> {
+    scaled_conv2d_with_algo(xs, weight, scale, padding, Conv2dAlgo::Auto)
+}
+
+fn scaled_conv2d_with_algo(
+    xs: &Tensor,
+    weight: &Tensor,
+    scale: f64,
+    padding: usize,
+    algo: Conv2dAlgo,
+) -> Result<Tensor> {
     // Validated here so that the fallback reports the same errors.
     Geom::forward(xs.dims(), weight.dims(), padding)?;
     let fast = xs.device().is_cpu()
@@ -144,9 +160,15 @@ pub fn conv2d_with_algo(
         && matches!(xs.dtype(), DType::F32 | DType::F64)
         && xs.dtype() == weight.dtype();
     if fast {
-        ConvOp::new(Kind::Forward, padding, algo).apply(xs, weight)
-    } else {
+        ConvOp {
+            scale,
+            ..ConvOp::new(Kind::Forward, padding, algo)
+        }
+        .apply(xs, weight)
+    } else if scale == 1.0 {
         xs.conv2d(weight, padding, 1, 1, 1)
+    } else {
+        xs.conv2d(&(weight * scale)?, padding, 1, 1, 1)
     }
 }
 
@@ -1765,6 +1787,12 @@ impl EqualConv2d {
 impl Module for EqualConv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         scaled_conv2d_with_bias(xs, &self.weight, self.scale, &self.bias, self.padding)
+    }
+}
+
+impl super::ConvBeforeNorm for EqualConv2d {
+    fn forward_before_norm(&self, xs: &Tensor) -> Result<Tensor> {
+        scaled_conv2d(xs, &self.weight, self.scale, self.padding)
     }
 }
 

@@ -139,6 +139,12 @@ impl Module for EqualConv3d {
     }
 }
 
+impl super::ConvBeforeNorm for EqualConv3d {
+    fn forward_before_norm(&self, xs: &Tensor) -> Result<Tensor> {
+        conv3d_impl(xs, &self.weight, self.scale, None, self.padding)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
