@@ -29,6 +29,7 @@ pub mod overlay;
 pub mod pipeline;
 pub mod predictor;
 pub mod preprocess;
+pub mod threads;
 
 pub use error::{ImageErrorKind, InferError};
 pub use predictor::{AngleOutputs, HeadOutputs, Prediction, Predictor};

@@ -106,6 +106,9 @@ fn main() -> ExitCode {
     #[cfg(feature = "mimalloc")]
     ssv_infer::allocator::keep_freed_memory();
     let cli = Cli::parse();
+    if cli.threads.is_none() {
+        ssv_infer::threads::pin_rayon_thread_count();
+    }
     if let Some(n) = cli.threads {
         // candle sizes its gemm and conv work by RAYON_NUM_THREADS; the pool runs it. Both
         // are set before any thread exists.

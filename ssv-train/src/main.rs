@@ -216,6 +216,7 @@ fn preset(name: &str) -> Result<ModelConfig> {
 
 fn main() -> ExitCode {
     ssv_infer::allocator::keep_freed_memory();
+    ssv_infer::threads::pin_rayon_thread_count();
     // candle runs element-wise ops (> 64K elements) on its own spin-waiting thread pool, sized
     // by this variable and read when the pool starts, at the first such op. On this project's
     // 2-core machines the training graph's many element-wise ops are memory-bound, and the

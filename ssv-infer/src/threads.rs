@@ -1,0 +1,50 @@
+//! Thread-count set-up for the binaries (`ssv-infer`, `ssv-train`), called first thing in
+//! `main`.
+//!
+//! candle asks for its thread count on every matrix product (`candle_core::utils::
+//! get_num_threads`). Without `RAYON_NUM_THREADS` it recounts the physical cores each time,
+//! by reading and parsing `/proc/cpuinfo` (`num_cpus::get_physical`): about 40 us per call on
+//! this project's 2-core machine, on the calling thread while the pool waits, and about a
+//! hundred calls per `mini` training iteration (2377 opens of `/proc/cpuinfo` in one
+//! `ssv-train bench --preset mini --repeats 3`, none with the variable set). Setting it made
+//! the `mini` iteration 11% faster (0.336-0.359 -> 0.304-0.317 s, 3 alternating rounds).
+
+use std::ffi::OsString;
+
+/// The `RAYON_NUM_THREADS` to set given its current value: none if the user chose one, else
+/// rayon's own default, the available parallelism, so that the pool is the size it would have
+/// been.
+pub fn rayon_thread_count(current: Option<OsString>) -> Option<String> {
+    match current {
+        Some(_) => None,
+        None => Some(
+            std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .to_string(),
+        ),
+    }
+}
+
+/// Sets `RAYON_NUM_THREADS` as [`rayon_thread_count`] says. Call it before any other thread
+/// exists: it changes the environment.
+pub fn pin_rayon_thread_count() {
+    if let Some(n) = rayon_thread_count(std::env::var_os("RAYON_NUM_THREADS")) {
+        std::env::set_var("RAYON_NUM_THREADS", n);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_chosen_count_is_kept_and_an_unset_one_is_rayons_default() {
+        assert_eq!(rayon_thread_count(Some("3".into())), None);
+        let default = std::thread::available_parallelism().unwrap().get();
+        assert_eq!(rayon_thread_count(None), Some(default.to_string()));
+        // rayon's global pool, started without the variable in this test binary, has that size.
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            assert_eq!(rayon::current_num_threads(), default);
+        }
+    }
+}
