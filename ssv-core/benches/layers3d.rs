@@ -3,8 +3,11 @@
 //! trilinear x2 as one custom op vs the same stencils composed from candle ops; and
 //! rotate_volume's fused kernel vs its composition of candle ops, at S's sizes.
 //!
-//! `cargo bench -p ssv-core --bench layers3d [-- conv3d|trilinear|rotate]`: medians of
-//! alternating repeats; the backward is timed on its own, on a graph built once.
+//! `cargo bench -p ssv-core --bench layers3d [-- conv3d|trilinear|rotate|s-layers]`: medians
+//! of alternating repeats; the backward is timed on its own, on a graph built once.
+//! `s-layers` times the forward, input gradient and weight gradient of each of the `small`
+//! preset's 3D convolutions at batch 8 on their own, the figures that
+//! `scripts/torch_yardstick.py --layers` gives for PyTorch.
 
 use std::time::Instant;
 
@@ -120,6 +123,45 @@ fn bench_conv3d(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// S's 3D convolutions in the `small` preset, (Cin, Cout, side).
+const SMALL_S_CONV3D: [(usize, usize, usize); 7] = [
+    (128, 128, 4),
+    (128, 64, 8),
+    (64, 64, 8),
+    (64, 32, 16),
+    (32, 32, 16),
+    (32, 16, 16),
+    (16, 16, 16),
+];
+
+fn bench_s_layers(dev: &Device) -> Result<()> {
+    let b = 8;
+    println!("small S's conv3d layers, batch {b}, k 3, pad 1: ms (GFLOP/s), each part alone");
+    println!("| Cin->Cout @side | forward | input grad | weight grad |");
+    println!("|---|---|---|---|");
+    for (ci, co, n) in SMALL_S_CONV3D {
+        let x = Tensor::randn(0f32, 1., (b, ci, n, n, n), dev)?;
+        let w = Tensor::randn(0f32, 0.05, (co, ci, 3, 3, 3), dev)?;
+        let (xv, wv) = (Var::from_tensor(&x)?, Var::from_tensor(&w)?);
+        let flop = 2.0 * (b * ci * co * 27 * n * n * n) as f64;
+        let forward = median_of(|| conv3d(&x, &w, 1).map(drop))?;
+        // Only x, or only w, is a variable: the backward computes that one gradient (and
+        // the sum's own backward, a fill of the output's size).
+        let dx_loss = conv3d(xv.as_tensor(), &w, 1)?.sum_all()?;
+        let dx = median_of(|| dx_loss.backward().map(drop))?;
+        let dw_loss = conv3d(&x, wv.as_tensor(), 1)?.sum_all()?;
+        let dw = median_of(|| dw_loss.backward().map(drop))?;
+        let cell = |ms: f64| format!("{ms:.2} ({:.0})", flop / ms / 1e6);
+        println!(
+            "| {ci}->{co} @{n} | {} | {} | {} |",
+            cell(forward),
+            cell(dx),
+            cell(dw)
+        );
+    }
+    Ok(())
+}
+
 fn bench_trilinear(dev: &Device) -> Result<()> {
     for (c, n) in [(512, 4), (512, 8)] {
         let m = 2 * n;
@@ -174,6 +216,9 @@ fn main() -> Result<()> {
     }
     if run("rotate") {
         bench_rotate(&dev)?;
+    }
+    if run("s-layers") {
+        bench_s_layers(&dev)?;
     }
     Ok(())
 }

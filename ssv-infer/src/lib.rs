@@ -16,6 +16,10 @@
 //! ```
 //!
 //! The `ssv-infer` binary (`src/main.rs`) is a thin command line over this library.
+//!
+//! An application should set `RAYON_NUM_THREADS` (or call
+//! [`threads::pin_rayon_thread_count`] first thing in `main`): without it candle re-reads
+//! `/proc/cpuinfo` on every matrix product, about 40 us each, a few per prediction.
 
 #[cfg(feature = "mimalloc")]
 pub mod allocator;
