@@ -1,5 +1,6 @@
 //! Speed of S's 3D layers on the CPU, each beside a reference run in the same process:
-//! conv3d (depth taps stacked into one conv2d) vs the sum of one conv2d per depth tap;
+//! conv3d (the direct 3D kernels for f32 with AVX-512, else depth taps stacked into one
+//! conv2d) vs the sum of one conv2d per depth tap;
 //! trilinear x2 as one custom op vs the same stencils composed from candle ops; and
 //! rotate_volume's fused kernel vs its composition of candle ops, at S's sizes.
 //!
@@ -113,7 +114,7 @@ fn bench_conv3d(dev: &Device) -> Result<()> {
     // S's 16^3 stage at a small channel count, and its 4^3 stage at full width.
     for (b, c, n) in [(4, 64, 16), (8, 512, 4)] {
         println!(
-            "conv3d ({b},{c},{n},{n},{n}) * ({c},{c},3,3,3), pad 1: stacked taps vs per-tap sum"
+            "conv3d ({b},{c},{n},{n},{n}) * ({c},{c},3,3,3), pad 1: conv3d vs per-tap sum"
         );
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (b, c, n, n, n), dev)?)?;
         let w = Var::from_tensor(&Tensor::randn(0f32, 0.05, (c, c, 3, 3, 3), dev)?)?;
