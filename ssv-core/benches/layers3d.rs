@@ -113,9 +113,7 @@ fn conv3d_per_tap(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor
 fn bench_conv3d(dev: &Device) -> Result<()> {
     // S's 16^3 stage at a small channel count, and its 4^3 stage at full width.
     for (b, c, n) in [(4, 64, 16), (8, 512, 4)] {
-        println!(
-            "conv3d ({b},{c},{n},{n},{n}) * ({c},{c},3,3,3), pad 1: conv3d vs per-tap sum"
-        );
+        println!("conv3d ({b},{c},{n},{n},{n}) * ({c},{c},3,3,3), pad 1: conv3d vs per-tap sum");
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (b, c, n, n, n), dev)?)?;
         let w = Var::from_tensor(&Tensor::randn(0f32, 0.05, (c, c, 3, 3, 3), dev)?)?;
         let g = Tensor::randn(0f32, 1., (b, c, n, n, n), dev)?;
