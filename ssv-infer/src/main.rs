@@ -106,9 +106,6 @@ fn main() -> ExitCode {
     #[cfg(feature = "mimalloc")]
     ssv_infer::allocator::keep_freed_memory();
     let cli = Cli::parse();
-    if cli.threads.is_none() {
-        ssv_infer::threads::pin_rayon_thread_count();
-    }
     if let Some(n) = cli.threads {
         // candle sizes its gemm and conv work by RAYON_NUM_THREADS; the pool runs it. Both
         // are set before any thread exists.
@@ -121,6 +118,8 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     }
+    // After --threads, which sets it itself: a no-op then.
+    ssv_infer::threads::pin_rayon_thread_count();
     let result = match cli.command {
         Command::Predict(args) => predict(args),
         Command::Info(args) => info(args),

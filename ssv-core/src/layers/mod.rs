@@ -15,6 +15,10 @@ pub mod trilinear;
 pub mod winograd;
 
 pub use activation::leaky_relu;
+pub use conv2d::EqualConv2d;
+pub use conv3d::EqualConv3d;
+pub use linear::EqualLinear;
+pub use norm::AdaIn;
 
 use candle_core::{Module, Result, Tensor};
 
@@ -26,7 +30,3 @@ pub trait ConvBeforeNorm: Module {
     /// The convolution without its bias; the same normalized output as [`Module::forward`].
     fn forward_before_norm(&self, xs: &Tensor) -> Result<Tensor>;
 }
-pub use conv2d::EqualConv2d;
-pub use conv3d::EqualConv3d;
-pub use linear::EqualLinear;
-pub use norm::AdaIn;
