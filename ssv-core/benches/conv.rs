@@ -4,7 +4,7 @@
 //! alike. Prints medians of the repeats.
 //!
 //! `cargo bench -p ssv-core --bench conv [-- SECTION...]`, sections: `gemm`, `layers`, `algo`,
-//! `batch16`, `train`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
+//! `batch16`, `train`, `wgrad`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
 //! (all of them by default), `net1` (`net` at batch 1).
 
 use candle_core::{Device, Result, Tensor, Var};
@@ -322,6 +322,33 @@ fn train_table(title: &str, layers: &[Layer], batch: usize) -> Result<()> {
     Ok(())
 }
 
+/// The weight gradient alone of each `small` V 3x3 layer at batch 8, the part the V step and
+/// the gradient-penalty step run most.
+fn wgrad_table() -> Result<()> {
+    let b = 8;
+    println!("\n## small V, batch {b}: weight gradient alone, ms (GFLOP/s)");
+    println!("| Cin->Cout @HxW | dw |");
+    println!("|---|---|");
+    for l @ &(ci, co, k, p, h) in SMALL.iter().filter(|l| l.2 == 3) {
+        let x = randn(&[b, ci, h, h])?;
+        let w = Var::from_tensor(&randn(&[co, ci, k, k])?)?;
+        // Only the weight is a variable: the backward runs its gradient (and the sum's own
+        // backward, a fill of the output's size).
+        let loss = conv2d(&x, w.as_tensor(), p)?.sum_all()?;
+        let flops = 2. * macs(l) * b as f64;
+        let t = race(
+            reps_for(flops, 0.3).max(9),
+            &mut [&mut || sync(loss.backward()?.get(&w).expect("dw"))],
+        )?[0];
+        println!(
+            "| {ci}->{co} @{h} | {:.2} ({:.0}) |",
+            t * 1e3,
+            flops / t / 1e9
+        );
+    }
+    Ok(())
+}
+
 fn backward_table() -> Result<()> {
     println!("\n## forward + backward (dx and dw), batch 8, 64->128 3x3 p1 @64x64: ms");
     let (b, ci, co, h) = (8, 64, 128, 64);
@@ -541,6 +568,9 @@ fn main() -> Result<()> {
     if run("train") {
         train_table("small V", &SMALL, 8)?;
         train_table("small S, 3D convs as stacked 2D", &SMALL_S3D, 8 * 16)?;
+    }
+    if run("wgrad") {
+        wgrad_table()?;
     }
     if run("backward") {
         backward_table()?;

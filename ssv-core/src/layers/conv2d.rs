@@ -198,7 +198,7 @@ enum Path {
 
 /// Sizes of one convolution, whichever of its three tensors they were read from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Geom {
+pub(super) struct Geom {
     batch: usize,
     c_in: usize,
     c_out: usize,
@@ -623,6 +623,12 @@ pub(super) trait Elem: WithDType {
         unreachable!("no direct kernel")
     }
 
+    /// The weight gradient on `gather_gemm` ([`weight_grad_gathered`]), where this type and
+    /// CPU have it and the output channels fill its vectors.
+    fn weight_grad_gathered(_g: &Geom, _x: &[Self], _grad: &[Self]) -> Option<Vec<Self>> {
+        None
+    }
+
     /// `dw[r, k] += sum_(image, n) g_image[r, n] * src_image[offsets[k] + n]` for r < rows,
     /// n < len, over `images` = (source offset, gradient offset) pairs, the gradient's rows
     /// `g_rs` apart.
@@ -662,6 +668,11 @@ impl Elem for f32 {
         parallel: bool,
     ) {
         direct::correlate(src, offsets, packed, shape, dst, dst_rs, parallel)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Option<Vec<f32>> {
+        super::gather_gemm::supports(g.c_out).then(|| weight_grad_gathered(g, x, grad))
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -1202,6 +1213,11 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> 
 /// the padded input serves again.
 fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T> {
     let (hp, wp, ho, wo, taps) = (g.hp(), g.wp(), g.ho(), g.wo(), g.taps());
+    if path != Path::Implicit {
+        if let Some(dw) = T::weight_grad_gathered(g, x, grad) {
+            return dw;
+        }
+    }
     if path == Path::Direct {
         return weight_grad_direct(g, x, grad);
     }
@@ -1297,6 +1313,42 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T>
         }
     }
     out
+}
+
+/// dw on `gather_gemm`, vectorised over output channels: every (Cin, kh, kw) tap offset by
+/// every output position of the batch, reduced in registers across the whole batch, where the
+/// direct kernel's dot products over positions end in horizontal sums. Measured on V's and
+/// S's layers (`cargo bench -p ssv-core --bench conv -- wgrad`).
+#[cfg(target_arch = "x86_64")]
+fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
+    use super::gather_gemm::{gather_gemm, transpose_into, transposed};
+    let (hp, wp, ho, wo) = (g.hp(), g.wp(), g.ho(), g.wo());
+    let (in_len, padded_len, positions) = (g.c_in * g.h * g.w, g.c_in * hp * wp, ho * wo);
+    let (n, k) = (g.c_out, g.c_in * g.taps());
+    let mut src = vec![0f32; g.batch * padded_len];
+    src.par_chunks_mut(padded_len.max(1))
+        .zip(x.par_chunks(in_len.max(1)))
+        .for_each(|(dst, x)| {
+            let mut one = Vec::new();
+            pad_into(
+                x,
+                (g.c_in, g.h, g.w),
+                (g.pad as isize, g.pad as isize),
+                &mut one,
+            );
+            dst.copy_from_slice(&one);
+        });
+    let mut gt = vec![0f32; g.batch * positions * n];
+    gt.par_chunks_mut((positions * n).max(1))
+        .zip(grad.par_chunks((positions * n).max(1)))
+        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
+    let offsets: Vec<usize> = (0..g.c_in)
+        .flat_map(|c| (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hp + i) * wp + j)))
+        .collect();
+    let bases: Vec<usize> = (0..g.batch)
+        .flat_map(|b| (0..ho).flat_map(move |y| (0..wo).map(move |x| b * padded_len + y * wp + x)))
+        .collect();
+    transposed(&gather_gemm(&src, &offsets, &bases, &gt, n), k, n, 1.)
 }
 
 /// dw by the direct kernel: each thread pads its share of the images and spreads their
@@ -2033,11 +2085,14 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn direct_gradients_match_the_f64_explicit_path() {
+    fn f32_gradients_match_the_f64_explicit_path() {
         // f32 runs the AVX-512 kernels (where present): the input gradient as the flipped
-        // convolution, the weight gradient as dot products. 7 output and 5 * taps source rows
-        // leave partial tiles; 13-wide rows and 3 images per thread leave masked tails and
-        // groups; 1 thread and 3 images, or 2 threads and an odd batch, split differently.
+        // convolution, the weight gradient as dot products for 7 output channels and on
+        // gather_gemm (its tiles of 4, 2 and 1 vectors, the batch split by rows with 1 thread
+        // and by positions with 2) for 64, 32 and 48, on the direct and the explicit paths.
+        // 7 output and 5 * taps source rows leave partial tiles; 13-wide rows and 3 images per
+        // thread leave masked tails and groups; 1 thread and 3 images, or 2 threads and an
+        // odd batch, split differently.
         let cases = [
             (3, 3, 1),
             (1, 1, 0),
@@ -2046,9 +2101,18 @@ pub(crate) mod tests {
             (3, 3, 2),
             (2, 3, 1),
         ];
-        let (ci, co, h, w) = (5, 7, 9, 13);
-        for (case, &(kh, kw, p)) in cases.iter().enumerate() {
-            for (b, threads) in [(3, 2), (3, 1), (6, 2)] {
+        let (h, w) = (9, 13);
+        let channels = [(5, 7), (5, 64), (3, 32), (4, 48)];
+        let algos = [Conv2dAlgo::Direct, Conv2dAlgo::Explicit];
+        for (case, (&(kh, kw, p), &(ci, co))) in cases
+            .iter()
+            .flat_map(|c| channels.iter().map(move |ch| (c, ch)))
+            .enumerate()
+        {
+            for ((b, threads), algo) in [(3, 2), (3, 1), (6, 2)]
+                .into_iter()
+                .flat_map(|bt| algos.map(|a| (bt, a)))
+            {
                 let seed = 100 + 10 * case as u64 + b as u64;
                 let (xs, ws) = ([b, ci, h, w], [co, ci, kh, kw]);
                 let (ho, wo) = (h + 2 * p + 1 - kh, w + 2 * p + 1 - kw);
@@ -2071,8 +2135,8 @@ pub(crate) mod tests {
                     (flat(g.get(&x).unwrap()), flat(g.get(&wv).unwrap()))
                 };
                 let (want_x, want_w) = grads(DType::F64, Conv2dAlgo::Explicit);
-                let (got_x, got_w) = grads(DType::F32, Conv2dAlgo::Direct);
-                let what = format!("{kh}x{kw} p{p} B{b} t{threads}");
+                let (got_x, got_w) = grads(DType::F32, algo);
+                let what = format!("{ci}->{co} {kh}x{kw} p{p} B{b} t{threads} {algo:?}");
                 assert_close(&got_x, &want_x, 1e-5, &format!("dx {what}"));
                 assert_close(&got_w, &want_w, 1e-5, &format!("dw {what}"));
             }

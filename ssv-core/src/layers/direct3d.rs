@@ -18,6 +18,7 @@ use rayon::prelude::*;
 
 use super::bias::add_in_place;
 use super::conv2d::{biased_backward, direct, weight_grad_group, Kind};
+use super::gather_gemm::{self, gather_gemm, transpose_into, transposed};
 
 /// Whether [`conv3d`] takes this convolution: f32 on a CPU with AVX-512, a cubic kernel and
 /// padding below its size (the input gradient pads by `k - 1 - p`).
@@ -148,10 +149,15 @@ impl Geom {
 }
 
 /// Zero-pads one (c, d, h, w) volume by `p` on every side into `dst`.
-fn pad_volume(src: &[f32], c: usize, [d, h, w]: [usize; 3], p: usize, dst: &mut Vec<f32>) {
-    let (dp, hp, wp) = (d + 2 * p, h + 2 * p, w + 2 * p);
+fn pad_volume(src: &[f32], c: usize, size: [usize; 3], p: usize, dst: &mut Vec<f32>) {
     dst.clear();
-    dst.resize(c * dp * hp * wp, 0.);
+    dst.resize(c * size.map(|s| s + 2 * p).iter().product::<usize>(), 0.);
+    pad_volume_into(src, size, p, dst);
+}
+
+/// [`pad_volume`] into a zeroed slice of the padded size.
+fn pad_volume_into(src: &[f32], [d, h, w]: [usize; 3], p: usize, dst: &mut [f32]) {
+    let (dp, hp, wp) = (d + 2 * p, h + 2 * p, w + 2 * p);
     for (plane, rows) in src.chunks_exact(h * w).enumerate() {
         let (ch, z) = (plane / d, plane % d);
         for (y, row) in rows.chunks_exact(w).enumerate() {
@@ -161,7 +167,85 @@ fn pad_volume(src: &[f32], c: usize, [d, h, w]: [usize; 3], p: usize, dst: &mut 
     }
 }
 
-fn forward(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
+/// Whether a convolution takes [`gather_gemm`] rather than the direct kernels: its output
+/// channels fill whole vectors, and, for the forward kernel (which the input gradient also
+/// runs), its rows are too narrow (under 16) to fill the direct kernels' position lanes. The
+/// weight gradient takes it at every size: its dot products over positions finish in
+/// horizontal sums, where the gathered GEMM accumulates across the whole batch in registers
+/// (measured on every S layer: `cargo bench -p ssv-core --bench layers3d -- s-layers`).
+fn takes_gather(g: &Geom, kind: Kind) -> bool {
+    let narrow = g.out()[2] < 16;
+    gather_gemm::supports(g.c_out) && (narrow || matches!(kind, Kind::WeightGrad))
+}
+
+/// Every image zero-padded by `p` into one buffer, image after image.
+fn pad_batch(x: &[f32], g: &Geom) -> Vec<f32> {
+    let in_len = g.c_in * g.size.iter().product::<usize>();
+    let volume = g.c_in * g.padded().iter().product::<usize>();
+    let mut out = vec![0f32; g.batch * volume];
+    out.par_chunks_mut(volume.max(1))
+        .zip(x.par_chunks(in_len.max(1)))
+        .for_each(|(dst, src)| pad_volume_into(src, g.size, g.pad, dst));
+    out
+}
+
+/// Where each output position (b, z, y, x) of the batch reads its (0, 0, 0, 0) tap in
+/// [`pad_batch`]'s buffer.
+fn position_bases(g: &Geom) -> Vec<usize> {
+    let ([_, hp, wp], [od, oh, ow]) = (g.padded(), g.out());
+    let volume = g.c_in * g.padded().iter().product::<usize>();
+    let mut bases = Vec::with_capacity(g.batch * od * oh * ow);
+    for b in 0..g.batch {
+        for z in 0..od {
+            for y in 0..oh {
+                bases.extend((0..ow).map(|x| b * volume + (z * hp + y) * wp + x));
+            }
+        }
+    }
+    bases
+}
+
+/// The forward on [`gather_gemm`], from the transposed weight (Cin k^3, Cout): positions by
+/// output channels, then back to channels first.
+fn forward_gather(g: &Geom, x: &[f32], wt: &[f32]) -> Vec<f32> {
+    let (n, positions) = (g.c_out, g.out().iter().product::<usize>());
+    let out = gather_gemm(&pad_batch(x, g), &position_bases(g), &g.offsets(), wt, n);
+    let mut y = vec![0f32; g.batch * n * positions];
+    y.par_chunks_mut(n * positions)
+        .zip(out.par_chunks(n * positions))
+        .for_each(|(y, out)| transpose_into(out, positions, n, 1., y));
+    y
+}
+
+/// The weight gradient on [`gather_gemm`]: taps by output channels, from the output gradient
+/// with positions first.
+fn weight_grad_gather(g: &Geom, x: &[f32], grad: &[f32], scale: f32) -> Vec<f32> {
+    let (k, n, positions) = (
+        g.c_in * g.taps(),
+        g.c_out,
+        g.out().iter().product::<usize>(),
+    );
+    let mut gt = vec![0f32; g.batch * positions * n];
+    gt.par_chunks_mut(positions * n)
+        .zip(grad.par_chunks(positions * n))
+        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
+    let out = gather_gemm(&pad_batch(x, g), &g.offsets(), &position_bases(g), &gt, n);
+    transposed(&out, k, n, scale)
+}
+
+/// The convolution of `x` with `scale * w`.
+fn forward(g: &Geom, x: &[f32], w: &[f32], scale: f32) -> Vec<f32> {
+    let k = g.c_in * g.taps();
+    if takes_gather(g, Kind::Forward) {
+        return forward_gather(g, x, &transposed(w, g.c_out, k, scale));
+    }
+    let scaled: Vec<f32>;
+    let w = if scale == 1. {
+        w
+    } else {
+        scaled = w.iter().map(|&v| v * scale).collect();
+        &scaled
+    };
     let ([d, h, wd], [_, hp, wp], [od, oh, ow]) = (g.size, g.padded(), g.out());
     let (in_len, out_len, slice) = (g.c_in * d * h * wd, g.c_out * od * oh * ow, oh * ow);
     let (offsets, packed) = (g.offsets(), direct::pack(w, g.c_out, g.c_in * g.taps()));
@@ -209,8 +293,24 @@ fn forward(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
     y
 }
 
-fn input_grad(g: &Geom, grad: &[f32], w: &[f32]) -> Vec<f32> {
-    let taps = g.taps();
+/// The gradient of `<grad, conv(x, scale * w)>` to x: the forward of the adjoint geometry on
+/// the flipped kernel, whose channels trade places.
+fn input_grad(g: &Geom, grad: &[f32], w: &[f32], scale: f32) -> Vec<f32> {
+    let (taps, adjoint) = (g.taps(), g.adjoint());
+    if takes_gather(&adjoint, Kind::Forward) {
+        // Straight to the transposed flipped kernel: row (o, t), column i.
+        let mut wt = vec![0f32; w.len()];
+        wt.par_chunks_mut(taps * g.c_in)
+            .zip(w.par_chunks(g.c_in * taps))
+            .for_each(|(wt, filters)| {
+                for (i, tap) in filters.chunks_exact(taps).enumerate() {
+                    for (t, &v) in tap.iter().enumerate() {
+                        wt[(taps - 1 - t) * g.c_in + i] = v * scale;
+                    }
+                }
+            });
+        return forward_gather(&adjoint, grad, &wt);
+    }
     let mut flipped = vec![0f32; w.len()];
     for (o, filters) in w.chunks_exact(g.c_in * taps).enumerate() {
         for (i, tap) in filters.chunks_exact(taps).enumerate() {
@@ -219,13 +319,16 @@ fn input_grad(g: &Geom, grad: &[f32], w: &[f32]) -> Vec<f32> {
             }
         }
     }
-    forward(&g.adjoint(), grad, &flipped)
+    forward(&adjoint, grad, &flipped, scale)
 }
 
 /// Each thread pads its share of the volumes and spreads their output-gradient slices onto
 /// the padded-width grid; every (b, z) slice is then one "image" of conv2d's direct weight
 /// gradient, with the 3D tap offsets.
-fn weight_grad(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
+fn weight_grad(g: &Geom, x: &[f32], grad: &[f32], scale: f32) -> Vec<f32> {
+    if takes_gather(g, Kind::WeightGrad) {
+        return weight_grad_gather(g, x, grad, scale);
+    }
     let ([d, h, wd], [dp, hp, wp], [od, oh, ow]) = (g.size, g.padded(), g.out());
     let (in_len, out_len, volume) = (
         g.c_in * d * h * wd,
@@ -269,6 +372,9 @@ fn weight_grad(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
     for part in &partials[1..] {
         dw.iter_mut().zip(part).for_each(|(a, &p)| *a += p);
     }
+    if scale != 1. {
+        dw.iter_mut().for_each(|v| *v *= scale);
+    }
     dw
 }
 
@@ -293,27 +399,21 @@ impl Conv3dOp {
         let g = Geom::new(self.kind, l1.dims(), l2.dims(), self.padding)?;
         let ([d, h, w], [od, oh, ow]) = (g.size, g.out());
         let (a, b) = (contiguous(a, l1)?, contiguous(b, l2)?);
-        let scale = self.scale as f32;
-        let scaled: Vec<f32>;
-        let b = match self.kind {
-            Kind::Forward | Kind::InputGrad if self.scale != 1.0 => {
-                scaled = b.iter().map(|&v| v * scale).collect();
-                &scaled[..]
-            }
-            _ => b,
-        };
+        let (scale, k) = (self.scale as f32, g.k);
         // One hand-over to the thread pool for the whole op (see conv2d's `ConvOp::run`).
         Ok(rayon::scope(|_| match self.kind {
-            Kind::Forward => (forward(&g, a, b), (g.batch, g.c_out, od, oh, ow).into()),
-            Kind::InputGrad => (input_grad(&g, a, b), (g.batch, g.c_in, d, h, w).into()),
-            Kind::WeightGrad => {
-                let k = g.k;
-                let mut dw = weight_grad(&g, a, b);
-                if self.scale != 1.0 {
-                    dw.iter_mut().for_each(|v| *v *= scale);
-                }
-                (dw, (g.c_out, g.c_in, k, k, k).into())
-            }
+            Kind::Forward => (
+                forward(&g, a, b, scale),
+                (g.batch, g.c_out, od, oh, ow).into(),
+            ),
+            Kind::InputGrad => (
+                input_grad(&g, a, b, scale),
+                (g.batch, g.c_in, d, h, w).into(),
+            ),
+            Kind::WeightGrad => (
+                weight_grad(&g, a, b, scale),
+                (g.c_out, g.c_in, k, k, k).into(),
+            ),
         }))
     }
 }
@@ -425,7 +525,6 @@ mod tests {
             eprintln!("no AVX-512: the direct 3D path is not compiled in use here");
             return;
         }
-        let (ci, co) = (5, 7);
         // Narrow slices (the padded-width grid), 17-wide rows (masked tails), k = 1 and 2.
         let cases = [
             ([3, 5, 7], 3, 1),
@@ -434,7 +533,14 @@ mod tests {
             ([2, 3, 4], 1, 0),
             ([3, 3, 4], 2, 1),
         ];
-        for (case, &(size, k, p)) in cases.iter().enumerate() {
+        // 5 -> 7 channels run on the direct kernels; 16 -> 64 and 32 -> 48 on gather_gemm
+        // (its tiles of 4, 2 and 1 vectors) wherever a kernel supports their channels.
+        let channels = [(5, 7), (16, 64), (32, 48)];
+        for (case, (&(size, k, p), &(ci, co))) in cases
+            .iter()
+            .flat_map(|c| channels.iter().map(move |ch| (c, ch)))
+            .enumerate()
+        {
             for (b, threads) in [(1, 2), (3, 2), (3, 1)] {
                 let seed = 200 + 10 * case as u64 + b as u64;
                 let xs = [b, ci, size[0], size[1], size[2]];
@@ -492,7 +598,7 @@ mod tests {
                         got,
                         want,
                         tol,
-                        &format!("{name} {size:?} k{k} p{p} B{b} t{threads}"),
+                        &format!("{name} {ci}->{co} {size:?} k{k} p{p} B{b} t{threads}"),
                     );
                 }
             }

@@ -8,6 +8,8 @@ pub mod conv3d;
 #[cfg(target_arch = "x86_64")]
 mod direct3d;
 pub mod fused;
+#[cfg(target_arch = "x86_64")]
+mod gather_gemm;
 pub mod linear;
 pub mod norm;
 pub mod rotate;
