@@ -623,10 +623,21 @@ pub(super) trait Elem: WithDType {
         unreachable!("no direct kernel")
     }
 
-    /// The weight gradient on `gather_gemm` ([`weight_grad_gathered`]), where this type and
-    /// CPU have it and the output channels fill its vectors.
-    fn weight_grad_gathered(_g: &Geom, _x: &[Self], _grad: &[Self]) -> Option<Vec<Self>> {
-        None
+    /// Whether `gather_gemm` runs this type's convolutions with `c_out` output channels on
+    /// this CPU (whole vectors of them).
+    fn gathers(_c_out: usize) -> bool {
+        false
+    }
+
+    /// The forward pass on `gather_gemm` ([`forward_gathered`]), where [`Elem::gathers`].
+    fn forward_gathered(_g: &Geom, _x: &[Self], _w: &[Self]) -> Vec<Self> {
+        unreachable!("no gather_gemm")
+    }
+
+    /// The weight gradient on `gather_gemm` ([`weight_grad_gathered`]), where
+    /// [`Elem::gathers`].
+    fn weight_grad_gathered(_g: &Geom, _x: &[Self], _grad: &[Self]) -> Vec<Self> {
+        unreachable!("no gather_gemm")
     }
 
     /// `dw[r, k] += sum_(image, n) g_image[r, n] * src_image[offsets[k] + n]` for r < rows,
@@ -671,8 +682,18 @@ impl Elem for f32 {
     }
 
     #[cfg(target_arch = "x86_64")]
-    fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Option<Vec<f32>> {
-        super::gather_gemm::supports(g.c_out).then(|| weight_grad_gathered(g, x, grad))
+    fn gathers(c_out: usize) -> bool {
+        super::gather_gemm::supports(c_out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn forward_gathered(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
+        forward_gathered(g, x, w)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
+        weight_grad_gathered(g, x, grad)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -1076,6 +1097,9 @@ fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
     let pad = (g.pad as isize, g.pad as isize);
     let (shape, kernel) = ((g.c_in, g.h, g.w), (g.c_out, g.kh, g.kw));
     match path {
+        // Small maps: gather_gemm fills its vectors with output channels where gemm would
+        // pack an im2col copy of every tap.
+        Path::Explicit if gathers::<T>(g) => T::forward_gathered(g, x, w),
         Path::Explicit => {
             let n = g.batch * spatial;
             let (col, mut y) = (im2col(g, x), vec![T::from_f64(0.); g.c_out * n]);
@@ -1151,7 +1175,7 @@ fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
 /// p > k - 1) and run the forward kernel.
 fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> {
     let (ho, wo, k) = (g.ho(), g.wo(), g.c_in * g.taps());
-    if path == Path::Direct && g.pad < g.kh.min(g.kw) {
+    if path != Path::Implicit && g.pad < g.kh.min(g.kw) && g.kh == g.kw {
         // The adjoint is itself a stride-1 convolution: of the output gradient, padded by
         // k - 1 - p, with the flipped kernel whose in and out channels trade places.
         let flipped = Geom {
@@ -1162,7 +1186,15 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> 
             pad: g.kh - 1 - g.pad,
             ..*g
         };
-        if g.kh == g.kw {
+        // The flipped kernel's copy costs as much per weight as gather_gemm's transposes: the
+        // forward's positions must pay for it too.
+        if path == Path::Direct
+            || gathers::<T>(&flipped)
+                && gathers::<T>(&Geom {
+                    c_out: g.c_in,
+                    ..*g
+                })
+        {
             let taps = g.taps();
             let mut wt = vec![T::from_f64(0.); w.len()];
             for (o, filters) in w.chunks_exact(g.c_in * taps).enumerate() {
@@ -1172,7 +1204,7 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> 
                     }
                 }
             }
-            return forward_cpu(&flipped, grad, &wt, Path::Direct);
+            return forward_cpu(&flipped, grad, &wt, path);
         }
     }
     if path == Path::Explicit {
@@ -1213,10 +1245,8 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> 
 /// the padded input serves again.
 fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T> {
     let (hp, wp, ho, wo, taps) = (g.hp(), g.wp(), g.ho(), g.wo(), g.taps());
-    if path != Path::Implicit {
-        if let Some(dw) = T::weight_grad_gathered(g, x, grad) {
-            return dw;
-        }
+    if path != Path::Implicit && gathers::<T>(g) {
+        return T::weight_grad_gathered(g, x, grad);
     }
     if path == Path::Direct {
         return weight_grad_direct(g, x, grad);
@@ -1315,6 +1345,13 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T>
     out
 }
 
+/// Whether a convolution runs on `gather_gemm`: its output channels fill whole vectors, and
+/// the batch has enough output positions (64) to share out in tiles and to pay for the
+/// transposes. V's final 4x4 convolution (one position per image) ran 2x slower on it.
+fn gathers<T: Elem>(g: &Geom) -> bool {
+    T::gathers(g.c_out) && g.batch * g.ho() * g.wo() >= 64
+}
+
 /// dw on `gather_gemm`, vectorised over output channels: every (Cin, kh, kw) tap offset by
 /// every output position of the batch, reduced in registers across the whole batch, where the
 /// direct kernel's dot products over positions end in horizontal sums. Measured on V's and
@@ -1322,9 +1359,37 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T>
 #[cfg(target_arch = "x86_64")]
 fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
     use super::gather_gemm::{gather_gemm, transpose_into, transposed};
+    let (n, k, positions) = (g.c_out, g.c_in * g.taps(), g.ho() * g.wo());
+    let mut gt = vec![0f32; g.batch * positions * n];
+    gt.par_chunks_mut((positions * n).max(1))
+        .zip(grad.par_chunks((positions * n).max(1)))
+        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
+    let (src, offsets, bases) = gathered_operands(g, x);
+    transposed(&gather_gemm(&src, &offsets, &bases, &gt, n), k, n, 1.)
+}
+
+/// The forward pass on `gather_gemm`: every output position of the batch by every (Cin, kh,
+/// kw) tap offset, then back from positions-first to channels-first.
+#[cfg(target_arch = "x86_64")]
+fn forward_gathered(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
+    use super::gather_gemm::{gather_gemm, transpose_into, transposed};
+    let (n, k, positions) = (g.c_out, g.c_in * g.taps(), g.ho() * g.wo());
+    let (src, offsets, bases) = gathered_operands(g, x);
+    let out = gather_gemm(&src, &bases, &offsets, &transposed(w, n, k, 1.), n);
+    let mut y = vec![0f32; g.batch * n * positions];
+    y.par_chunks_mut((n * positions).max(1))
+        .zip(out.par_chunks((n * positions).max(1)))
+        .for_each(|(y, out)| transpose_into(out, positions, n, 1., y));
+    y
+}
+
+/// `gather_gemm`'s operands for a convolution of `x`: the zero-padded batch, image after
+/// image; each (Cin, kh, kw) tap's offset in a padded image, in the weight's order; and where
+/// each output position (b, y, x) reads its (0, 0, 0) tap.
+#[cfg(target_arch = "x86_64")]
+fn gathered_operands(g: &Geom, x: &[f32]) -> (Vec<f32>, Vec<usize>, Vec<usize>) {
     let (hp, wp, ho, wo) = (g.hp(), g.wp(), g.ho(), g.wo());
-    let (in_len, padded_len, positions) = (g.c_in * g.h * g.w, g.c_in * hp * wp, ho * wo);
-    let (n, k) = (g.c_out, g.c_in * g.taps());
+    let (in_len, padded_len) = (g.c_in * g.h * g.w, g.c_in * hp * wp);
     let mut src = vec![0f32; g.batch * padded_len];
     src.par_chunks_mut(padded_len.max(1))
         .zip(x.par_chunks(in_len.max(1)))
@@ -1338,17 +1403,13 @@ fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
             );
             dst.copy_from_slice(&one);
         });
-    let mut gt = vec![0f32; g.batch * positions * n];
-    gt.par_chunks_mut((positions * n).max(1))
-        .zip(grad.par_chunks((positions * n).max(1)))
-        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
-    let offsets: Vec<usize> = (0..g.c_in)
+    let offsets = (0..g.c_in)
         .flat_map(|c| (0..g.kh).flat_map(move |i| (0..g.kw).map(move |j| (c * hp + i) * wp + j)))
         .collect();
-    let bases: Vec<usize> = (0..g.batch)
+    let bases = (0..g.batch)
         .flat_map(|b| (0..ho).flat_map(move |y| (0..wo).map(move |x| b * padded_len + y * wp + x)))
         .collect();
-    transposed(&gather_gemm(&src, &offsets, &bases, &gt, n), k, n, 1.)
+    (src, offsets, bases)
 }
 
 /// dw by the direct kernel: each thread pads its share of the images and spreads their
@@ -2041,8 +2102,14 @@ pub(crate) mod tests {
 
     #[test]
     fn forward_matches_naive_loops() {
-        let (ci, co, h, w) = (3, 4, 5, 7);
-        for (case, &(kh, kw, p)) in CASES.iter().enumerate() {
+        // 4 output channels run gemm or the direct kernel; 32 run gather_gemm (f32) on the
+        // explicit path.
+        let (h, w) = (5, 7);
+        for (case, &(kh, kw, p), (ci, co)) in CASES
+            .iter()
+            .enumerate()
+            .flat_map(|(i, c)| [(3, 4), (3, 32)].map(|ch| (i, c, ch)))
+        {
             // 1 thread: per-image gemms; 2 threads: whole images per thread; 3 threads with
             // B = 2: the gemm-parallel remainder.
             for (b, threads) in [(2, 1), (2, 2), (2, 3), (3, 2)] {
@@ -2056,7 +2123,8 @@ pub(crate) mod tests {
                     let xt = tensor(&x, &[b, ci, h, w]).to_dtype(dtype).unwrap();
                     let wt = tensor(&wt, &[co, ci, kh, kw]).to_dtype(dtype).unwrap();
                     let y = in_pool(threads, || conv2d_with_algo(&xt, &wt, p, algo)).unwrap();
-                    let what = format!("{dtype:?} {algo:?} {kh}x{kw} p{p} B{b} t{threads}");
+                    let what =
+                        format!("{dtype:?} {algo:?} {ci}->{co} {kh}x{kw} p{p} B{b} t{threads}");
                     assert_eq!(y.dims(), shape, "{what}");
                     let rtol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
                     assert_close(&flat(&y), &want, rtol, &what);
@@ -2089,7 +2157,8 @@ pub(crate) mod tests {
         // f32 runs the AVX-512 kernels (where present): the input gradient as the flipped
         // convolution, the weight gradient as dot products for 7 output channels and on
         // gather_gemm (its tiles of 4, 2 and 1 vectors, the batch split by rows with 1 thread
-        // and by positions with 2) for 64, 32 and 48, on the direct and the explicit paths.
+        // and by positions with 2) for 64, 32 and 48, on the direct and the explicit paths;
+        // 16 input channels take the explicit path's input gradient onto gather_gemm.
         // 7 output and 5 * taps source rows leave partial tiles; 13-wide rows and 3 images per
         // thread leave masked tails and groups; 1 thread and 3 images, or 2 threads and an
         // odd batch, split differently.
@@ -2102,7 +2171,7 @@ pub(crate) mod tests {
             (2, 3, 1),
         ];
         let (h, w) = (9, 13);
-        let channels = [(5, 7), (5, 64), (3, 32), (4, 48)];
+        let channels = [(5, 7), (5, 64), (3, 32), (4, 48), (16, 5)];
         let algos = [Conv2dAlgo::Direct, Conv2dAlgo::Explicit];
         for (case, (&(kh, kw, p), &(ci, co))) in cases
             .iter()
