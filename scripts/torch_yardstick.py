@@ -2,8 +2,8 @@
 """PyTorch reference for `ssv-train bench`: the same viewpoint network V, timed the same way.
 
 The issue-3 yardstick was measured in PyTorch on a V of another size; per-GMAC speed depends on
-the layer shapes, so this script builds *our* V and S (`ssv-core/src/vpnet.rs`, `synthesis.rs`; the `small` and
-`mini` presets) in PyTorch and times the bench's parts, so that both can be measured side by side on
+the layer shapes, so this script builds *our* V and S (`ssv-core/src/vpnet.rs`, `synthesis.rs`; the `small`,
+`mini` and `paper` presets) in PyTorch and times the bench's parts, so that both can be measured side by side on
 the same machine in the same minutes:
 
 - `v_forward_backward`: V forward on the real batch, style MSE + viewpoint heads + mean score,
@@ -33,11 +33,13 @@ PRESETS = {
     # resolution, stem, blocks, final, head, style_dim (ssv-core/src/config.rs)
     "small": (64, 32, [32, 64, 128, 256], 256, 128, 64),
     "mini": (32, 16, [32, 64, 128], 128, 64, 32),
+    "paper": (128, 128, [256, 512, 512, 512, 512], 512, 256, 128),
 }
 S_PRESETS = {
     # style_half, mapping_layers, blocks3d, post_rotation, projection, blocks2d
     "small": (32, 4, [128, 64, 32], [32, 32, 16, 16], 256, [128, 64, 32]),
     "mini": (16, 4, [64, 32], [32, 16], 128, [64, 32, 16]),
+    "paper": (64, 8, [512, 512, 256], [128, 128, 64, 64], 1024, [512, 512, 256, 128]),
 }
 
 

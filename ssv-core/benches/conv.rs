@@ -4,7 +4,7 @@
 //! alike. Prints medians of the repeats.
 //!
 //! `cargo bench -p ssv-core --bench conv [-- SECTION...]`, sections: `gemm`, `layers`, `algo`,
-//! `batch16`, `train`, `wgrad`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
+//! `batch16`, `train`, `wgrad`, `wgrad-official`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
 //! (all of them by default), `net1` (`net` at batch 1).
 
 use candle_core::{Device, Result, Tensor, Var};
@@ -322,14 +322,14 @@ fn train_table(title: &str, layers: &[Layer], batch: usize) -> Result<()> {
     Ok(())
 }
 
-/// The weight gradient alone of each `small` V 3x3 layer at batch 8, the part the V step and
+/// The weight gradient alone of each 3x3 layer of a V at batch 8, the part the V step and
 /// the gradient-penalty step run most.
-fn wgrad_table() -> Result<()> {
+fn wgrad_table(title: &str, layers: &[Layer], reps: usize) -> Result<()> {
     let b = 8;
-    println!("\n## small V, batch {b}: weight gradient alone, ms (GFLOP/s)");
+    println!("\n## {title}, batch {b}: weight gradient alone, ms (GFLOP/s)");
     println!("| Cin->Cout @HxW | dw |");
     println!("|---|---|");
-    for l @ &(ci, co, k, p, h) in SMALL.iter().filter(|l| l.2 == 3) {
+    for l @ &(ci, co, k, p, h) in layers.iter().filter(|l| l.2 == 3) {
         let x = randn(&[b, ci, h, h])?;
         let w = Var::from_tensor(&randn(&[co, ci, k, k])?)?;
         // Only the weight is a variable: the backward runs its gradient (and the sum's own
@@ -337,7 +337,7 @@ fn wgrad_table() -> Result<()> {
         let loss = conv2d(&x, w.as_tensor(), p)?.sum_all()?;
         let flops = 2. * macs(l) * b as f64;
         let t = race(
-            reps_for(flops, 0.3).max(9),
+            reps_for(flops, 0.3).max(reps),
             &mut [&mut || sync(loss.backward()?.get(&w).expect("dw"))],
         )?[0];
         println!(
@@ -540,7 +540,9 @@ fn main() -> Result<()> {
         .skip(1)
         .filter(|a| !a.starts_with('-'))
         .collect();
-    let run = |s: &str| (args.is_empty() && s != "net1") || args.iter().any(|a| a == s);
+    let run = |s: &str| {
+        (args.is_empty() && !["net1", "wgrad-official"].contains(&s)) || args.iter().any(|a| a == s)
+    };
     println!("rayon threads: {}", rayon::current_num_threads());
     let big = randn(&[2048, 2048])?;
     let t = race(5, &mut [&mut || sync(&big.matmul(&big)?)])?[0];
@@ -570,7 +572,10 @@ fn main() -> Result<()> {
         train_table("small S, 3D convs as stacked 2D", &SMALL_S3D, 8 * 16)?;
     }
     if run("wgrad") {
-        wgrad_table()?;
+        wgrad_table("small V", &SMALL, 9)?;
+    }
+    if run("wgrad-official") {
+        wgrad_table("official V", &OFFICIAL, 5)?;
     }
     if run("backward") {
         backward_table()?;
