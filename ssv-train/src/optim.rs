@@ -6,8 +6,9 @@
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Result, Tensor, Var};
+use candle_core::{CpuStorage, Layout, Result, Storage, Tensor, Var};
 use candle_nn::VarMap;
+use rayon::prelude::*;
 
 use crate::config::AdamConfig;
 
@@ -18,6 +19,85 @@ struct Param {
     lr_scale: f64,
     m: Tensor,
     v: Tensor,
+}
+
+/// One step's factors: `m_hat = m * inv_correction1` (candle divides by a scalar as a
+/// multiply by its inverse, and the host path rounds the same way).
+struct Coefficients {
+    beta1: f64,
+    beta2: f64,
+    inv_correction1: f64,
+    inv_correction2: f64,
+    eps: f64,
+}
+
+/// The update as tensor ops, for any device and dtype.
+fn update_with_ops(p: &mut Param, g: &Tensor, k: &Coefficients, step: f64) -> Result<()> {
+    p.m = ((&p.m * k.beta1)? + (g * (1.0 - k.beta1))?)?;
+    p.v = ((&p.v * k.beta2)? + (g.sqr()? * (1.0 - k.beta2))?)?;
+    let m_hat = (&p.m * k.inv_correction1)?;
+    let v_hat = (&p.v * k.inv_correction2)?;
+    let update = (m_hat / (v_hat.sqrt()? + k.eps)?)?;
+    let next = (p.var.as_tensor().detach() - (update * step)?)?;
+    p.var.set(&next)
+}
+
+/// The same update in one pass over contiguous f32 host memory, element by element with the
+/// roundings of [`update_with_ops`] (tested equal to it, value for value). The ops make about a dozen passes,
+/// each into a fresh tensor: 8.7 ms of a `small` V step for V's 2.9 million weights.
+/// Returns false, touching nothing, where the tensors are not contiguous f32 on the CPU.
+fn update_on_host(p: &mut Param, g: &Tensor, k: &Coefficients, step: f64) -> Result<bool> {
+    let (shape, device) = (p.var.shape().clone(), p.var.device().clone());
+    let (b1, b2) = (k.beta1 as f32, k.beta2 as f32);
+    let (a1, a2) = ((1.0 - k.beta1) as f32, (1.0 - k.beta2) as f32);
+    let (c1, c2) = (k.inv_correction1 as f32, k.inv_correction2 as f32);
+    let (eps, step) = (k.eps as f32, step as f32);
+    let (m, v, w) = {
+        let (gs, gl) = g.storage_and_layout();
+        let (ws, wl) = p.var.as_tensor().storage_and_layout();
+        let (ms, ml) = p.m.storage_and_layout();
+        let (vs, vl) = p.v.storage_and_layout();
+        let (Some(g), Some(w), Some(m), Some(v)) = (
+            host_f32(&gs, gl),
+            host_f32(&ws, wl),
+            host_f32(&ms, ml),
+            host_f32(&vs, vl),
+        ) else {
+            return Ok(false);
+        };
+        let n = w.len();
+        let (mut m1, mut v1, mut w1) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+        const CHUNK: usize = 1 << 14;
+        m1.par_chunks_mut(CHUNK)
+            .zip(v1.par_chunks_mut(CHUNK))
+            .zip(w1.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(c, ((m1, v1), w1))| {
+                let at = c * CHUNK;
+                for (i, ((m1, v1), w1)) in m1.iter_mut().zip(v1).zip(w1).enumerate() {
+                    let (g, j) = (g[at + i], at + i);
+                    *m1 = m[j] * b1 + g * a1;
+                    *v1 = v[j] * b2 + g * g * a2;
+                    let update = (*m1 * c1) / ((*v1 * c2).sqrt() + eps);
+                    *w1 = w[j] - update * step;
+                }
+            });
+        (m1, v1, w1)
+    };
+    p.m = Tensor::from_vec(m, shape.clone(), &device)?;
+    p.v = Tensor::from_vec(v, shape.clone(), &device)?;
+    p.var.set(&Tensor::from_vec(w, shape, &device)?)?;
+    Ok(true)
+}
+
+/// A contiguous f32 host tensor's elements.
+fn host_f32<'a>(storage: &'a Storage, layout: &Layout) -> Option<&'a [f32]> {
+    match storage {
+        Storage::Cpu(CpuStorage::F32(data)) => layout
+            .contiguous_offsets()
+            .map(|(start, end)| &data[start..end]),
+        _ => None,
+    }
 }
 
 /// Adam over a fixed, name-sorted set of variables.
@@ -73,20 +153,21 @@ impl Adam {
             eps,
         } = self.config;
         let t = self.t as i32;
-        let correction1 = 1.0 - beta1.powi(t);
-        let correction2 = 1.0 - beta2.powi(t);
+        let k = Coefficients {
+            beta1,
+            beta2,
+            inv_correction1: 1.0 / (1.0 - beta1.powi(t)),
+            inv_correction2: 1.0 / (1.0 - beta2.powi(t)),
+            eps,
+        };
         for p in &mut self.params {
             let Some(g) = grads.get(p.var.as_tensor()) else {
                 continue;
             };
-            let g = g.detach();
-            p.m = ((&p.m * beta1)? + (&g * (1.0 - beta1))?)?;
-            p.v = ((&p.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
-            let m_hat = (&p.m / correction1)?;
-            let v_hat = (&p.v / correction2)?;
-            let update = (m_hat / (v_hat.sqrt()? + eps)?)?;
-            let next = (p.var.as_tensor().detach() - (update * (lr * p.lr_scale))?)?;
-            p.var.set(&next)?;
+            let step = lr * p.lr_scale;
+            if !update_on_host(p, g, &k, step)? {
+                update_with_ops(p, &g.detach(), &k, step)?;
+            }
         }
         Ok(())
     }
@@ -190,6 +271,59 @@ mod tests {
         let got = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap()[0];
         assert!((got(&a) - host_adam(&ga, &cfg, 0.01, 1.0)).abs() < 1e-12);
         assert!((got(&b) - host_adam(&gb, &cfg, 1.0, -2.0)).abs() < 1e-12);
+    }
+
+    /// The host pass against the tensor ops, over several steps of random gradients (three
+    /// chunks of the pass, a partial last one) and a mapping-layer learning-rate scale.
+    #[test]
+    fn the_host_pass_equals_the_tensor_ops() {
+        let d = Device::Cpu;
+        let n = (1 << 15) + 123;
+        let cfg = AdamConfig::default();
+        let w0 = Tensor::randn(0f32, 1., n, &d).unwrap();
+        let fresh = |name: &str| Param {
+            name: name.into(),
+            var: Var::from_tensor(&w0).unwrap(),
+            lr_scale: 0.01,
+            m: w0.zeros_like().unwrap(),
+            v: w0.zeros_like().unwrap(),
+        };
+        let (mut host, mut ops) = (fresh("host"), fresh("ops"));
+        for t in 1..=4 {
+            let g = Tensor::randn(0f32, 1., n, &d).unwrap();
+            let k = Coefficients {
+                beta1: cfg.beta1,
+                beta2: cfg.beta2,
+                inv_correction1: 1.0 / (1.0 - cfg.beta1.powi(t)),
+                inv_correction2: 1.0 / (1.0 - cfg.beta2.powi(t)),
+                eps: cfg.eps,
+            };
+            let step = cfg.lr * 0.01;
+            assert!(update_on_host(&mut host, &g, &k, step).unwrap());
+            update_with_ops(&mut ops, &g, &k, step).unwrap();
+            let flat = |t: &Tensor| t.to_vec1::<f32>().unwrap();
+            for (what, a, b) in [
+                ("weight", host.var.as_tensor(), ops.var.as_tensor()),
+                ("m", &host.m, &ops.m),
+                ("v", &host.v, &ops.v),
+            ] {
+                let (a, b) = (flat(a), flat(b));
+                let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+                assert_eq!(differ, 0, "{what} after step {t}: {differ} of {n} differ");
+            }
+        }
+        // f64 (the tests' reference dtype) has no host pass.
+        let mut p = fresh("f64");
+        p.var = Var::from_tensor(&w0.to_dtype(DType::F64).unwrap()).unwrap();
+        let g = p.var.as_tensor().ones_like().unwrap();
+        let k = Coefficients {
+            beta1: 0.9,
+            beta2: 0.99,
+            inv_correction1: 1.0,
+            inv_correction2: 1.0,
+            eps: 1e-8,
+        };
+        assert!(!update_on_host(&mut p, &g, &k, 0.1).unwrap());
     }
 
     #[test]
