@@ -1195,15 +1195,7 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> 
                     ..*g
                 })
         {
-            let taps = g.taps();
-            let mut wt = vec![T::from_f64(0.); w.len()];
-            for (o, filters) in w.chunks_exact(g.c_in * taps).enumerate() {
-                for (i, tap) in filters.chunks_exact(taps).enumerate() {
-                    for (t, &v) in tap.iter().enumerate() {
-                        wt[(i * g.c_out + o) * taps + taps - 1 - t] = v;
-                    }
-                }
-            }
+            let wt = flipped_kernel(w, g.c_out, g.c_in, g.taps());
             return forward_cpu(&flipped, grad, &wt, path);
         }
     }
@@ -1343,6 +1335,20 @@ fn weight_grad_cpu<T: Elem>(g: &Geom, x: &[T], grad: &[T], path: Path) -> Vec<T>
         }
     }
     out
+}
+
+/// The kernel of a stride-1 convolution's adjoint: (Cout, Cin, taps) -> (Cin, Cout, taps)
+/// with the taps in reverse order (2D here, 3D in `direct3d`).
+pub(super) fn flipped_kernel<T: Elem>(w: &[T], c_out: usize, c_in: usize, taps: usize) -> Vec<T> {
+    let mut flipped = vec![T::from_f64(0.); w.len()];
+    for (o, filters) in w.chunks_exact(c_in * taps).enumerate() {
+        for (i, tap) in filters.chunks_exact(taps).enumerate() {
+            for (t, &v) in tap.iter().enumerate() {
+                flipped[(i * c_out + o) * taps + taps - 1 - t] = v;
+            }
+        }
+    }
+    flipped
 }
 
 /// Whether a convolution runs on `gather_gemm`: its output channels fill whole vectors, and

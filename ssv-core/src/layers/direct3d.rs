@@ -17,7 +17,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result,
 use rayon::prelude::*;
 
 use super::bias::add_in_place;
-use super::conv2d::{biased_backward, direct, weight_grad_group, Kind};
+use super::conv2d::{biased_backward, direct, flipped_kernel, weight_grad_group, Kind};
 use super::gather_gemm::{self, gather_gemm, transpose_into, transposed};
 
 /// Whether [`conv3d`] takes this convolution: f32 on a CPU with AVX-512, a cubic kernel and
@@ -311,14 +311,7 @@ fn input_grad(g: &Geom, grad: &[f32], w: &[f32], scale: f32) -> Vec<f32> {
             });
         return forward_gather(&adjoint, grad, &wt);
     }
-    let mut flipped = vec![0f32; w.len()];
-    for (o, filters) in w.chunks_exact(g.c_in * taps).enumerate() {
-        for (i, tap) in filters.chunks_exact(taps).enumerate() {
-            for (t, &v) in tap.iter().enumerate() {
-                flipped[(i * g.c_out + o) * taps + taps - 1 - t] = v;
-            }
-        }
-    }
+    let flipped = flipped_kernel(w, g.c_out, g.c_in, taps);
     forward(&adjoint, grad, &flipped, scale)
 }
 
