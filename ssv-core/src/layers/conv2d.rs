@@ -1188,13 +1188,7 @@ fn input_grad_cpu<T: Elem>(g: &Geom, grad: &[T], w: &[T], path: Path) -> Vec<T> 
         };
         // The flipped kernel's copy costs as much per weight as gather_gemm's transposes: the
         // forward's positions must pay for it too.
-        if path == Path::Direct
-            || gathers::<T>(&flipped)
-                && gathers::<T>(&Geom {
-                    c_out: g.c_in,
-                    ..*g
-                })
-        {
+        if path == Path::Direct || gathers::<T>(&flipped) && enough_positions(g) {
             let wt = flipped_kernel(w, g.c_out, g.c_in, g.taps());
             return forward_cpu(&flipped, grad, &wt, path);
         }
@@ -1355,7 +1349,11 @@ pub(super) fn flipped_kernel<T: Elem>(w: &[T], c_out: usize, c_in: usize, taps: 
 /// the batch has enough output positions (64) to share out in tiles and to pay for the
 /// transposes. V's final 4x4 convolution (one position per image) ran 2x slower on it.
 fn gathers<T: Elem>(g: &Geom) -> bool {
-    T::gathers(g.c_out) && g.batch * g.ho() * g.wo() >= 64
+    T::gathers(g.c_out) && enough_positions(g)
+}
+
+fn enough_positions(g: &Geom) -> bool {
+    g.batch * g.ho() * g.wo() >= 64
 }
 
 /// dw on `gather_gemm`, vectorised over output channels: every (Cin, kh, kw) tap offset by
@@ -1364,29 +1362,19 @@ fn gathers<T: Elem>(g: &Geom) -> bool {
 /// S's layers (`cargo bench -p ssv-core --bench conv -- wgrad`).
 #[cfg(target_arch = "x86_64")]
 fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
-    use super::gather_gemm::{gather_gemm, transpose_into, transposed};
-    let (n, k, positions) = (g.c_out, g.c_in * g.taps(), g.ho() * g.wo());
-    let mut gt = vec![0f32; g.batch * positions * n];
-    gt.par_chunks_mut((positions * n).max(1))
-        .zip(grad.par_chunks((positions * n).max(1)))
-        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
     let (src, offsets, bases) = gathered_operands(g, x);
-    transposed(&gather_gemm(&src, &offsets, &bases, &gt, n), k, n, 1.)
+    let positions = g.ho() * g.wo();
+    super::gather_gemm::weight_gradient(&src, &offsets, &bases, grad, g.c_out, positions, 1.)
 }
 
 /// The forward pass on `gather_gemm`: every output position of the batch by every (Cin, kh,
-/// kw) tap offset, then back from positions-first to channels-first.
+/// kw) tap offset.
 #[cfg(target_arch = "x86_64")]
 fn forward_gathered(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
-    use super::gather_gemm::{gather_gemm, transpose_into, transposed};
-    let (n, k, positions) = (g.c_out, g.c_in * g.taps(), g.ho() * g.wo());
+    use super::gather_gemm::{convolve, transposed};
     let (src, offsets, bases) = gathered_operands(g, x);
-    let out = gather_gemm(&src, &bases, &offsets, &transposed(w, n, k, 1.), n);
-    let mut y = vec![0f32; g.batch * n * positions];
-    y.par_chunks_mut((n * positions).max(1))
-        .zip(out.par_chunks((n * positions).max(1)))
-        .for_each(|(y, out)| transpose_into(out, positions, n, 1., y));
-    y
+    let wt = transposed(w, g.c_out, g.c_in * g.taps(), 1.);
+    convolve(&src, &offsets, &bases, &wt, g.c_out, g.ho() * g.wo())
 }
 
 /// `gather_gemm`'s operands for a convolution of `x`: the zero-padded batch, image after

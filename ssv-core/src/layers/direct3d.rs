@@ -18,7 +18,7 @@ use rayon::prelude::*;
 
 use super::bias::add_in_place;
 use super::conv2d::{biased_backward, direct, flipped_kernel, weight_grad_group, Kind};
-use super::gather_gemm::{self, gather_gemm, transpose_into, transposed};
+use super::gather_gemm::{self, transposed};
 
 /// Whether [`conv3d`] takes this convolution: f32 on a CPU with AVX-512, a cubic kernel and
 /// padding below its size (the input gradient pads by `k - 1 - p`).
@@ -167,7 +167,7 @@ fn pad_volume_into(src: &[f32], [d, h, w]: [usize; 3], p: usize, dst: &mut [f32]
     }
 }
 
-/// Whether a convolution takes [`gather_gemm`] rather than the direct kernels: its output
+/// Whether a convolution takes `gather_gemm` rather than the direct kernels: its output
 /// channels fill whole vectors, and, for the forward kernel (which the input gradient also
 /// runs), its rows are too narrow (under 16) to fill the direct kernels' position lanes. The
 /// weight gradient takes it at every size: its dot products over positions finish in
@@ -205,32 +205,18 @@ fn position_bases(g: &Geom) -> Vec<usize> {
     bases
 }
 
-/// The forward on [`gather_gemm`], from the transposed weight (Cin k^3, Cout): positions by
-/// output channels, then back to channels first.
+/// The forward on `gather_gemm`, from the transposed weight (Cin k^3, Cout).
 fn forward_gather(g: &Geom, x: &[f32], wt: &[f32]) -> Vec<f32> {
-    let (n, positions) = (g.c_out, g.out().iter().product::<usize>());
-    let out = gather_gemm(&pad_batch(x, g), &position_bases(g), &g.offsets(), wt, n);
-    let mut y = vec![0f32; g.batch * n * positions];
-    y.par_chunks_mut(n * positions)
-        .zip(out.par_chunks(n * positions))
-        .for_each(|(y, out)| transpose_into(out, positions, n, 1., y));
-    y
+    let positions = g.out().iter().product();
+    let (src, bases) = (pad_batch(x, g), position_bases(g));
+    gather_gemm::convolve(&src, &g.offsets(), &bases, wt, g.c_out, positions)
 }
 
-/// The weight gradient on [`gather_gemm`]: taps by output channels, from the output gradient
-/// with positions first.
+/// The weight gradient on `gather_gemm`, times `scale`.
 fn weight_grad_gather(g: &Geom, x: &[f32], grad: &[f32], scale: f32) -> Vec<f32> {
-    let (k, n, positions) = (
-        g.c_in * g.taps(),
-        g.c_out,
-        g.out().iter().product::<usize>(),
-    );
-    let mut gt = vec![0f32; g.batch * positions * n];
-    gt.par_chunks_mut(positions * n)
-        .zip(grad.par_chunks(positions * n))
-        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
-    let out = gather_gemm(&pad_batch(x, g), &g.offsets(), &position_bases(g), &gt, n);
-    transposed(&out, k, n, scale)
+    let positions = g.out().iter().product();
+    let (src, bases) = (pad_batch(x, g), position_bases(g));
+    gather_gemm::weight_gradient(&src, &g.offsets(), &bases, grad, g.c_out, positions, scale)
 }
 
 /// The convolution of `x` with `scale * w`.

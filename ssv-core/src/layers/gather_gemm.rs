@@ -42,6 +42,51 @@ pub(super) fn gather_gemm(
     }
 }
 
+/// A convolution's forward pass on [`gather_gemm`]: every output position (`bases`, image
+/// after image, `positions` per image) by every tap (`offsets`), with `wt` the weight
+/// transposed to (taps, n); the result channels first, (batch, n, positions).
+pub(super) fn convolve(
+    src: &[f32],
+    offsets: &[usize],
+    bases: &[usize],
+    wt: &[f32],
+    n: usize,
+    positions: usize,
+) -> Vec<f32> {
+    let out = gather_gemm(src, bases, offsets, wt, n);
+    let image = (n * positions).max(1);
+    let mut y = vec![0f32; out.len()];
+    y.par_chunks_mut(image)
+        .zip(out.par_chunks(image))
+        .for_each(|(y, out)| transpose_into(out, positions, n, 1., y));
+    y
+}
+
+/// A convolution's weight gradient on [`gather_gemm`], times `scale`: every tap (`offsets`) by
+/// every output position (`bases`), from the output gradient `grad` (batch, n, positions);
+/// the result (n, taps), the weight's layout.
+pub(super) fn weight_gradient(
+    src: &[f32],
+    offsets: &[usize],
+    bases: &[usize],
+    grad: &[f32],
+    n: usize,
+    positions: usize,
+    scale: f32,
+) -> Vec<f32> {
+    let image = (n * positions).max(1);
+    let mut gt = vec![0f32; grad.len()];
+    gt.par_chunks_mut(image)
+        .zip(grad.par_chunks(image))
+        .for_each(|(gt, grad)| transpose_into(grad, n, positions, 1., gt));
+    transposed(
+        &gather_gemm(src, offsets, bases, &gt, n),
+        offsets.len(),
+        n,
+        scale,
+    )
+}
+
 /// [`gather_gemm`] in tiles of ROWS rows by VECS vectors of output channels.
 fn tiles<const ROWS: usize, const VECS: usize>(
     src: &[f32],
@@ -191,7 +236,7 @@ pub(super) fn transposed(src: &[f32], rows: usize, cols: usize, scale: f32) -> V
 }
 
 /// [`transposed`] into `dst`, which holds (cols, rows).
-pub(super) fn transpose_into(src: &[f32], rows: usize, cols: usize, scale: f32, dst: &mut [f32]) {
+fn transpose_into(src: &[f32], rows: usize, cols: usize, scale: f32, dst: &mut [f32]) {
     assert!(src.len() >= rows * cols, "transpose: source too short");
     assert!(
         dst.len() == rows * cols,
