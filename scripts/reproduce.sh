@@ -85,9 +85,15 @@ if [[ ! -f $work/test/labels.csv ]]; then
     run "$bin/ssv-train" synth --category $category --n "$test_n" --size 64 --seed $((seed + 2)) --out "$work/test"
 fi
 
-# The gradient penalty runs on every 4th V step with 4x its weight (lazy regularisation, as in
-# StyleGAN2): a quarter of its cost, a fifth more steps within the budget.
-sampling="\"sampling\": {$ranges}, \"gradient_penalty_every\": 4"
+# Three departures from the released code's settings, for a CPU budget (docs/results.md):
+# - the gradient penalty runs on every 4th V step with 4x its weight (lazy regularisation, as in
+#   StyleGAN2): a quarter of its cost, a fifth more steps within the budget;
+# - Adam's learning rate is StyleGAN2's 2e-3 rather than 5e-4: L_sv gets as far in 1,500 steps
+#   as it did in about 4,500;
+# - the synthetic images V learns viewpoints from (L_sv) are moved by up to 8% of their width,
+#   the crop jitter of the real images, which S's centred images lack; without it V read a
+#   sideways shift as a viewpoint.
+sampling="\"sampling\": {$ranges}, \"gradient_penalty_every\": 4, \"adam\": {\"lr\": 0.002}, \"sv_shift\": 0.08"
 mkdir -p "$work/configs"
 echo "{$sampling}" > "$work/configs/full.json"
 echo "{$sampling, \"losses\": {\"imc\": false}}" > "$work/configs/no-imc.json"

@@ -25,6 +25,12 @@ pub struct TrainConfig {
     /// k-th V step only, weighted k times, so that its average pull is unchanged. 1, the
     /// paper's way, computes it every step; the penalty is about a third of a CPU iteration.
     pub gradient_penalty_every: u64,
+    /// Moves the synthetic images V learns viewpoints from in `L_sv` by up to this fraction of
+    /// their width ([`crate::sampling::shift`]; 0: off, the paper's way). Not in the paper: it
+    /// gives V's synthetic lessons the crop jitter of real collections, which S's centred
+    /// images lack early in training and which V otherwise reads as a viewpoint (a head
+    /// shifted sideways as a tilt; `docs/results.md`).
+    pub sv_shift: f64,
 }
 
 impl Default for TrainConfig {
@@ -39,6 +45,7 @@ impl Default for TrainConfig {
             sampling: ViewpointRange::default(),
             perceptual: PerceptualConfig::default(),
             gradient_penalty_every: 1,
+            sv_shift: 0.0,
         }
     }
 }
@@ -49,6 +56,12 @@ impl TrainConfig {
         if self.batch_size < 2 {
             // Minibatch stddev and the triple batch of L_sv,pair need company.
             return Err(format!("batch_size must be >= 2, got {}", self.batch_size));
+        }
+        if !(0.0..0.5).contains(&self.sv_shift) {
+            return Err(format!(
+                "sv_shift must lie in [0, 0.5), got {}",
+                self.sv_shift
+            ));
         }
         if self.gradient_penalty_every == 0 {
             return Err("gradient_penalty_every must be >= 1".into());

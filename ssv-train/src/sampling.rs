@@ -56,6 +56,25 @@ pub fn uniform(rng: &mut impl Rng, n: usize, device: &Device) -> Result<Tensor> 
     Tensor::from_vec(values, n, device)
 }
 
+/// `images` (B, C, H, W), each moved by a random whole number of pixels, up to `max_shift` of
+/// the width (and height) each way, the edge pixels repeated into the uncovered border: the
+/// crop jitter of a real collection, which a synthesis network's centred output lacks.
+pub fn shift(rng: &mut impl Rng, images: &Tensor, max_shift: f64) -> Result<Tensor> {
+    let (b, _c, h, w) = images.dims4()?;
+    let k = (max_shift * w.max(h) as f64).round() as usize;
+    if k == 0 {
+        return Ok(images.clone());
+    }
+    let padded = images.pad_with_same(2, k, k)?.pad_with_same(3, k, k)?;
+    let moved = (0..b)
+        .map(|i| {
+            let (dy, dx) = (rng.random_range(0..=2 * k), rng.random_range(0..=2 * k));
+            padded.narrow(0, i, 1)?.narrow(2, dy, h)?.narrow(3, dx, w)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&moved, 0)
+}
+
 /// (n, 3, 3) rotation matrices of host viewpoints.
 pub fn rotations(viewpoints: &[Viewpoint], device: &Device) -> Result<Tensor> {
     let angles: Vec<f32> = viewpoints
@@ -177,5 +196,39 @@ mod tests {
             assert_ne!(v[i], v[4 + i], "(z0, v1) changes the viewpoint");
         }
         assert_eq!(b.rotations.dims(), &[12, 3, 3]);
+    }
+
+    #[test]
+    fn shifting_moves_whole_pixels_and_repeats_the_edge() {
+        let dev = Device::Cpu;
+        let (b, h, w) = (16, 6, 8);
+        let values: Vec<f32> = (0..b * h * w).map(|i| i as f32).collect();
+        let images = Tensor::from_vec(values.clone(), (b, 1, h, w), &dev).unwrap();
+        // 0.25 of the width of 8: up to 2 pixels each way.
+        let moved = shift(&mut rng(2, 0, Purpose::VStep), &images, 0.25).unwrap();
+        let moved: Vec<Vec<Vec<f32>>> = moved.squeeze(1).unwrap().to_vec3().unwrap();
+        let mut offsets = std::collections::BTreeSet::new();
+        for (i, img) in moved.iter().enumerate() {
+            let src = |y: isize, x: isize| {
+                let (y, x) = (
+                    y.clamp(0, h as isize - 1) as usize,
+                    x.clamp(0, w as isize - 1) as usize,
+                );
+                values[(i * h + y) * w + x]
+            };
+            let found = (-2..=2isize)
+                .flat_map(|dy| (-2..=2isize).map(move |dx| (dy, dx)))
+                .find(|&(dy, dx)| {
+                    (0..h)
+                        .all(|y| (0..w).all(|x| img[y][x] == src(y as isize + dy, x as isize + dx)))
+                });
+            offsets.insert(found.expect("each image is its source moved by at most 2 pixels"));
+        }
+        assert!(offsets.len() > 4, "offsets vary: {offsets:?}");
+        let still = shift(&mut rng(2, 0, Purpose::VStep), &images, 0.0).unwrap();
+        assert_eq!(
+            still.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            values
+        );
     }
 }

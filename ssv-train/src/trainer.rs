@@ -376,7 +376,17 @@ impl Trainer {
                 }
             }
             if on.sv {
-                let sv = losses::l_sv(&out_fake, &synth.styles, &synth.targets)?;
+                // V's viewpoint lesson on moved copies (its own pass; L_dis keeps S's images).
+                let shifted;
+                let out_fake = if cfg.sv_shift > 0.0 {
+                    shifted = self
+                        .v
+                        .forward(&sampling::shift(&mut rng, &fake, cfg.sv_shift)?)?;
+                    &shifted
+                } else {
+                    &out_fake
+                };
+                let sv = losses::l_sv(out_fake, &synth.styles, &synth.targets)?;
                 totals.add("L_sv.style", &sv.style, w.style)?;
                 totals.add("L_sv.viewpoint", &sv.viewpoint, w.viewpoint)?;
             }

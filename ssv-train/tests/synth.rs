@@ -13,7 +13,7 @@ use ssv_train::synth::mesh::{ellipsoid, Material, Mesh, Vec3};
 use ssv_train::synth::raster::{render_mesh, Background, Camera, Lighting};
 use ssv_train::synth::{
     read_labels, render, sample, write_collection, Category, Shape, SynthError, SynthOptions,
-    LABELS_HEADER,
+    FACTORS_FILE, FACTORS_HEADER, LABELS_HEADER,
 };
 
 fn options(category: Category, n: usize, size: u32, seed: u64, out: &Path) -> SynthOptions {
@@ -83,8 +83,8 @@ fn flipped_render_is_the_render_of_the_flipped_viewpoint() {
     }
 }
 
-/// Normal renders are not mirror-symmetric: the light, the background and the crop shift
-/// break it (the collection is not made of flip pairs).
+/// Normal renders are not mirror-symmetric: the background and the crop shift break it (the
+/// collection is not made of flip pairs).
 #[test]
 fn styles_break_image_symmetry() {
     let (v, style) = sample(Category::Head, 3, 0);
@@ -328,7 +328,7 @@ fn collections_are_deterministic_for_a_seed_and_any_thread_count() {
         folder_bytes(&dirs[1]),
         folder_bytes(&dirs[2]),
     );
-    assert_eq!(a.len(), 7, "6 images and labels.csv");
+    assert_eq!(a.len(), 8, "6 images, labels.csv and factors.csv");
     assert!(a == b, "1 and 2 threads wrote different collections");
     for ((name, x), (_, y)) in a.iter().zip(&c) {
         assert_ne!(x, y, "{name} is the same for seeds 5 and 6");
@@ -343,6 +343,39 @@ fn collections_are_deterministic_for_a_seed_and_any_thread_count() {
 }
 
 #[test]
+fn factors_list_each_image_style() {
+    let tmp = tempfile::tempdir().unwrap();
+    for category in Category::ALL {
+        let dir = tmp.path().join(category.name());
+        write_collection(&options(category, 5, 16, 4, &dir)).unwrap();
+        let text = std::fs::read_to_string(dir.join(FACTORS_FILE)).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some(FACTORS_HEADER));
+        let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+        assert_eq!(rows.len(), 5);
+        for (i, row) in rows.iter().enumerate() {
+            assert_eq!(row[0], format!("images/{i:05}.png"));
+            let values: Vec<f64> = row[1..].iter().map(|v| v.parse().unwrap()).collect();
+            let (_, style) = sample(category, 4, i as u64);
+            assert_eq!(values, style.factors(), "{category} image {i}");
+            assert_eq!(values[5], style.crop_scale);
+            assert_eq!(
+                [values[6], values[7]],
+                [style.crop_shift.x, style.crop_shift.y]
+            );
+        }
+        let names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert!(
+            names.iter().all(|n| !n.starts_with('.')),
+            "temporary files left: {names:?}"
+        );
+    }
+}
+
+#[test]
 fn labels_round_trip_and_lie_in_range() {
     let tmp = tempfile::tempdir().unwrap();
     for category in Category::ALL {
@@ -351,7 +384,6 @@ fn labels_round_trip_and_lie_in_range() {
         assert_eq!(report.images, 12);
         let text = std::fs::read_to_string(dir.join("labels.csv")).unwrap();
         assert_eq!(text.lines().next(), Some(LABELS_HEADER));
-        assert!(!dir.join("labels.csv.partial").exists());
         let labels = read_labels(&report.labels).unwrap();
         assert_eq!(labels.len(), 12);
         let range = category.viewpoint_range();

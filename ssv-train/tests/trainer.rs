@@ -167,6 +167,28 @@ fn ablation_switches_remove_their_terms() {
 }
 
 #[test]
+fn shifting_changes_only_the_viewpoint_lessons() {
+    let plain = &run(
+        &mut Trainer::new(ModelConfig::tiny(), config(), 4, &CPU).unwrap(),
+        0..1,
+    )[0];
+    let mut cfg = config();
+    cfg.sv_shift = 0.2;
+    let moved = &run(
+        &mut Trainer::new(ModelConfig::tiny(), cfg, 4, &CPU).unwrap(),
+        0..1,
+    )[0];
+    // The same S images and real images: L_dis and the real-image losses are unchanged...
+    for same in ["L_dis.wasserstein", "L_dis.drift", "L_imc", "L_sym"] {
+        assert_eq!(plain.terms[same], moved.terms[same], "{same}");
+    }
+    // ...while V reads viewpoints and styles from moved copies.
+    for differs in ["L_sv.viewpoint", "L_sv.style"] {
+        assert_ne!(plain.terms[differs], moved.terms[differs], "{differs}");
+    }
+}
+
+#[test]
 fn a_lazy_gradient_penalty_runs_on_every_kth_step_only() {
     let mut cfg = config();
     cfg.gradient_penalty_every = 3;

@@ -39,7 +39,6 @@ pub mod mesh;
 pub mod raster;
 
 use std::fmt;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Instant;
@@ -50,6 +49,7 @@ use nalgebra::Vector2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use ssv_core::checkpoint::write_atomic;
 use ssv_core::Viewpoint;
 
 use crate::config::ViewpointRange;
@@ -64,6 +64,13 @@ pub const SUPERSAMPLE: u32 = 3;
 /// The file of labels, in the collection's folder.
 pub const LABELS_FILE: &str = "labels.csv";
 pub const LABELS_HEADER: &str = "file,azimuth_deg,elevation_deg,tilt_deg";
+
+/// The file of nuisance factors ([`Style::factors`]), in the collection's folder: what each
+/// image's style drew, so that a model's predictions can be checked for following something
+/// other than the viewpoint (`scripts/python/nuisance.py`).
+pub const FACTORS_FILE: &str = "factors.csv";
+pub const FACTORS_HEADER: &str = "file,light_intensity,ambient,background_luma,\
+background_ramp_x,background_ramp_y,crop_scale,shift_x,shift_y,object_luma,detail_luma";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Category {
@@ -149,19 +156,20 @@ pub struct Style {
 }
 
 impl Style {
-    /// A random style: shape and colours, a light from the camera's side (somewhat above on
-    /// average), a background of one or two colours, object size +-5%, shift +-3% of the width.
+    /// A random style: shape and colours, a light of random strength from above the camera, a
+    /// background of one or two colours, object size +-5%, shift +-3% of the width.
     pub fn sample(category: Category, rng: &mut impl Rng) -> Self {
         let shape = match category {
             Category::Head => Shape::Head(HeadStyle::sample(rng)),
             Category::Car => Shape::Car(CarStyle::sample(rng)),
         };
-        let direction = Vec3::new(
-            rng.random_range(-0.9..0.9),
-            rng.random_range(-0.9..0.3),
-            rng.random_range(-1.0..-0.3),
-        )
-        .normalize();
+        // One light, above the camera, in every image; only its strength and the ambient
+        // light vary. A light whose direction varies is a pose cue S cannot imitate in a CPU
+        // budget: S bakes its shading into the rotating volume, so V learns "lit side = turned
+        // side", and on collections lit from the side at random V's azimuth followed the
+        // light (correlation 0.87-0.90 with a light up to 70 degrees aside, 0.56-0.60 with
+        // 23), not the head. See docs/results.md.
+        let direction = Vec3::new(0.0, -0.3, -1.0).normalize();
         let lighting = Lighting {
             direction,
             intensity: rng.random_range(0.55..0.95),
@@ -186,6 +194,34 @@ impl Style {
             crop_scale: rng.random_range(0.95..1.05),
             crop_shift: Vector2::new(rng.random_range(-0.06..0.06), rng.random_range(-0.06..0.06)),
         }
+    }
+
+    /// The numbers of [`FACTORS_HEADER`] after `file`: light intensity and ambient; the
+    /// background's mean luma and its luma change from one side to the other along x and y;
+    /// crop scale and shift (x right, y down, in normalized frame units); the luma of the
+    /// object's main colour (skin, paint) and of its detail (hair, hubs).
+    pub fn factors(&self) -> [f64; 10] {
+        let luma = |c: [f32; 3]| {
+            0.299 * f64::from(c[0]) + 0.587 * f64::from(c[1]) + 0.114 * f64::from(c[2])
+        };
+        let b = &self.background;
+        let ramp = luma(b.to) - luma(b.from);
+        let (object, detail) = match &self.shape {
+            Shape::Head(h) => (h.skin, h.hair),
+            Shape::Car(c) => (c.paint, c.hub),
+        };
+        [
+            f64::from(self.lighting.intensity),
+            f64::from(self.lighting.ambient),
+            (luma(b.from) + luma(b.to)) / 2.0,
+            ramp * b.direction.x,
+            ramp * b.direction.y,
+            self.crop_scale,
+            self.crop_shift.x,
+            self.crop_shift.y,
+            luma(object),
+            luma(detail),
+        ]
     }
 
     pub fn category(&self) -> Category {
@@ -392,7 +428,7 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     }
     let pool = pool.build()?;
     let (category, n, size, seed) = (options.category, options.n, options.size, options.seed);
-    let rows: Vec<Label> = pool.install(|| {
+    let rows: Vec<(Label, [f64; 10])> = pool.install(|| {
         (0..n)
             .into_par_iter()
             .map(|i| {
@@ -403,13 +439,26 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
                     .save_with_format(&path, image::ImageFormat::Png)
                     .map_err(|source| SynthError::Image { path, source })?;
                 bar.inc(1);
-                Ok(Label { file, viewpoint })
+                Ok((Label { file, viewpoint }, style.factors()))
             })
             .collect::<Result<_, SynthError>>()
     })?;
     bar.finish_and_clear();
+    let (rows, factors): (Vec<Label>, Vec<[f64; 10]>) = rows.into_iter().unzip();
 
-    let partial = out.join(format!("{LABELS_FILE}.partial"));
+    let mut text = String::with_capacity(96 * (n + 1));
+    text.push_str(FACTORS_HEADER);
+    text.push('\n');
+    for (row, values) in rows.iter().zip(&factors) {
+        text.push_str(&row.file);
+        for v in values {
+            text.push_str(&format!(",{v}"));
+        }
+        text.push('\n');
+    }
+    let factors_file = out.join(FACTORS_FILE);
+    write_atomic(&factors_file, text.as_bytes()).map_err(io_error(&factors_file))?;
+
     let mut text = String::with_capacity(64 * (n + 1));
     text.push_str(LABELS_HEADER);
     text.push('\n');
@@ -417,11 +466,7 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
         let [a, e, t] = row.viewpoint.to_deg();
         text.push_str(&format!("{},{a},{e},{t}\n", row.file));
     }
-    let mut file = std::fs::File::create(&partial).map_err(io_error(&partial))?;
-    file.write_all(text.as_bytes())
-        .and_then(|()| file.sync_all())
-        .map_err(io_error(&partial))?;
-    std::fs::rename(&partial, &labels).map_err(io_error(&labels))?;
+    write_atomic(&labels, text.as_bytes()).map_err(io_error(&labels))?;
     Ok(SynthReport {
         images: n,
         labels,
