@@ -12,8 +12,8 @@ use ssv_core::Viewpoint;
 use ssv_train::synth::mesh::{ellipsoid, Material, Mesh, Vec3};
 use ssv_train::synth::raster::{render_mesh, Background, Camera, Lighting};
 use ssv_train::synth::{
-    read_labels, render, sample, write_collection, Category, Shape, SynthError, SynthOptions,
-    FACTORS_FILE, FACTORS_HEADER, LABELS_HEADER,
+    read_labels, render, sample, write_collection, Category, Factors, Shape, SynthError,
+    SynthOptions, FACTORS_FILE, FACTORS_HEADER, LABELS_HEADER,
 };
 
 fn options(category: Category, n: usize, size: u32, seed: u64, out: &Path) -> SynthOptions {
@@ -351,6 +351,11 @@ fn factors_list_each_image_style() {
         let text = std::fs::read_to_string(dir.join(FACTORS_FILE)).unwrap();
         let mut lines = text.lines();
         assert_eq!(lines.next(), Some(FACTORS_HEADER));
+        assert_eq!(
+            FACTORS_HEADER.split(',').count(),
+            1 + std::mem::size_of::<Factors>() / std::mem::size_of::<f64>(),
+            "a name for every factor"
+        );
         let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 5);
         for (i, row) in rows.iter().enumerate() {

@@ -72,6 +72,9 @@ pub const FACTORS_FILE: &str = "factors.csv";
 pub const FACTORS_HEADER: &str = "file,light_intensity,ambient,background_luma,\
 background_ramp_x,background_ramp_y,crop_scale,shift_x,shift_y,object_luma,detail_luma";
 
+/// One row of `factors.csv` after its `file`, in the order of [`FACTORS_HEADER`].
+pub type Factors = [f64; 10];
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Category {
     Head,
@@ -200,7 +203,7 @@ impl Style {
     /// background's mean luma and its luma change from one side to the other along x and y;
     /// crop scale and shift (x right, y down, in normalized frame units); the luma of the
     /// object's main colour (skin, paint) and of its detail (hair, hubs).
-    pub fn factors(&self) -> [f64; 10] {
+    pub fn factors(&self) -> Factors {
         let luma = |c: [f32; 3]| {
             0.299 * f64::from(c[0]) + 0.587 * f64::from(c[1]) + 0.114 * f64::from(c[2])
         };
@@ -428,7 +431,7 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     }
     let pool = pool.build()?;
     let (category, n, size, seed) = (options.category, options.n, options.size, options.seed);
-    let rows: Vec<(Label, [f64; 10])> = pool.install(|| {
+    let rows: Vec<(Label, Factors)> = pool.install(|| {
         (0..n)
             .into_par_iter()
             .map(|i| {
@@ -444,7 +447,7 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
             .collect::<Result<_, SynthError>>()
     })?;
     bar.finish_and_clear();
-    let (rows, factors): (Vec<Label>, Vec<[f64; 10]>) = rows.into_iter().unzip();
+    let (rows, factors): (Vec<Label>, Vec<Factors>) = rows.into_iter().unzip();
 
     let mut text = String::with_capacity(96 * (n + 1));
     text.push_str(FACTORS_HEADER);
