@@ -16,7 +16,7 @@
 set -euo pipefail
 
 minutes=25
-preset=mini
+preset=
 work=
 train_n=20000
 test_n=1000
@@ -46,6 +46,10 @@ case "$category" in
         # S samples viewpoints from the collection's ranges (azimuth +-80, elevation +-40, tilt
         # +-30 degrees), as the paper's released command does for faces with its own ranges.
         ranges='"azimuth": [-1.396, 1.396], "elevation": [-0.698, 0.698], "tilt": [-0.524, 0.524]'
+        # mini's V with S's volume rotated at 16^3 rather than 8^3: a 25-minute run does 40%
+        # fewer steps but ends level (MAE 16.0 against 15.8), and at equal steps it is ahead
+        # (17.4 against 19.0 at step 2,000), so a longer budget favours it (docs/results.md).
+        preset=${preset:-mini-16}
         ;;
     car)
         work=${work:-target/reproduce-cars}
@@ -55,6 +59,7 @@ case "$category" in
         # Full-circle azimuth, elevation from 35 degrees above to 5 below (negative is above in
         # SPEC's y-down convention; see docs/synthetic-data.md), tilt +-10 degrees.
         ranges='"azimuth": [-3.14159, 3.14159], "elevation": [-0.611, 0.087], "tilt": [-0.175, 0.175]'
+        preset=${preset:-mini}  # as docs/results-cars.md was measured
         ;;
     *) echo "--category must be head or car, got $category" >&2; exit 2 ;;
 esac
@@ -103,13 +108,15 @@ echo "{$sampling, \"losses\": {\"imc\": false, \"sym\": false}}" > "$work/config
 # small networks gain little from a second thread: two single-threaded runs side by side do
 # nearly twice the steps of one run on two cores).
 export RAYON_NUM_THREADS=$threads CANDLE_NUM_THREADS=1
+# Every checkpoint is kept (--keep 100), so that the error can be traced step by step afterwards.
 train_ssv() {
     local name=$1
     if [[ ! -f $work/runs/$name/v-latest.safetensors ]]; then
         rm -rf "$work/runs/$name"
         run "$bin/ssv-train" train --data "$work/train/images" --preset "$preset" \
             --out "$work/runs/$name" --minutes "$minutes" --seed "$seed" \
-            --config "$work/configs/$name.json" --checkpoint-every 1000 --visuals-every 1000 \
+            --config "$work/configs/$name.json" --checkpoint-every 1000 --keep 100 \
+            --visuals-every 1000 \
             > "$work/$name.log" 2>&1
     fi
 }

@@ -133,7 +133,15 @@ pub struct ModelConfig {
 }
 
 /// The named presets.
-pub const PRESETS: [&str; 6] = ["paper", "paper-car", "official", "small", "mini", "tiny"];
+pub const PRESETS: [&str; 7] = [
+    "paper",
+    "paper-car",
+    "official",
+    "small",
+    "mini",
+    "mini-16",
+    "tiny",
+];
 
 impl ModelConfig {
     /// Looks a preset up by name.
@@ -152,6 +160,7 @@ impl ModelConfig {
             }
             "small" => Self::small(),
             "mini" => Self::mini(),
+            "mini-16" => Self::mini_16(),
             "tiny" => Self::tiny(),
             _ => return None,
         })
@@ -233,6 +242,22 @@ impl ModelConfig {
                 blocks2d: vec![64, 32, 16],
             }),
         }
+    }
+
+    /// `mini` with S's volume rotated at 16^3 rather than 8^3 (narrow there, so S costs about
+    /// 1.7x `mini`'s): a finer grid to turn the head in.
+    pub fn mini_16() -> Self {
+        let mut cfg = Self::mini();
+        cfg.preset = "mini-16".into();
+        cfg.s = Some(SConfig {
+            style_half: 16,
+            mapping_layers: 4,
+            blocks3d: vec![64, 32, 8],
+            post_rotation: vec![8, 8],
+            projection_channels: 128,
+            blocks2d: vec![64, 32],
+        });
+        cfg
     }
 
     /// For tests: 32 px, a handful of channels, an 8^3 volume; trains in seconds.
