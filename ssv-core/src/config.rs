@@ -247,17 +247,18 @@ impl ModelConfig {
     /// `mini` with S's volume rotated at 16^3 rather than 8^3 (narrow there, so S costs about
     /// 1.7x `mini`'s): a finer grid to turn the head in.
     pub fn mini_16() -> Self {
-        let mut cfg = Self::mini();
-        cfg.preset = "mini-16".into();
-        cfg.s = Some(SConfig {
-            style_half: 16,
-            mapping_layers: 4,
-            blocks3d: vec![64, 32, 8],
-            post_rotation: vec![8, 8],
-            projection_channels: 128,
-            blocks2d: vec![64, 32],
-        });
-        cfg
+        let mini = Self::mini();
+        let s = mini.s.expect("mini has an S");
+        Self {
+            preset: "mini-16".into(),
+            s: Some(SConfig {
+                blocks3d: vec![64, 32, 8],
+                post_rotation: vec![8, 8],
+                blocks2d: vec![64, 32],
+                ..s
+            }),
+            ..mini
+        }
     }
 
     /// For tests: 32 px, a handful of channels, an 8^3 volume; trains in seconds.
