@@ -8,7 +8,8 @@
 #
 #   scripts/reproduce.sh [--category head|car] [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K] [--jobs 1|2]
 #
-# Writes docs/results.md (cars: docs/results-cars.md: the table, the commands, the wall times) and
+# Writes the generated section of docs/results.md (cars: docs/results-cars.md: the table, the error
+# of every checkpoint, the commands, the wall times; the text after the section is kept) and
 # docs/results/ (cars: docs/results-cars/: the SSV-Full run's sample grid, viewpoint sweeps and
 # loss curves). With the defaults (25 minutes per run, two runs at a time) about an hour on a
 # 2-core CPU (cars: half an hour); the work folder keeps every run, its log and its evaluation for
@@ -158,6 +159,25 @@ for name in "${methods[@]}"; do
     echo "eval $name: $(cat "$work/eval/$name.json")" >&2
 done
 
+# Every checkpoint of the self-supervised runs, calibrated and scored the same way: how the error
+# moved during training (a rerun scores only the new ones).
+mkdir -p "$work/eval/steps"
+for name in "${methods[@]}"; do
+    [[ $name == supervised ]] && continue
+    for ckpt in "$work/runs/$name"/ckpt-*.safetensors; do
+        [[ -e $ckpt ]] || continue
+        step=$(basename "$ckpt" .safetensors); step=${step#ckpt-}
+        score=$work/eval/steps/$name-$step.json
+        [[ -f $score ]] && continue
+        "$bin/ssv-train" calibrate --model "$ckpt" --labeled "$work/test" --n 100 --seed "$seed" \
+            --method "$calibration" --out "$work/eval/steps/$name-$step.safetensors" > /dev/null
+        "$bin/ssv-train" eval --model "$work/eval/steps/$name-$step.safetensors" \
+            --labeled "$work/test" --json > "$score.tmp"
+        mv "$score.tmp" "$score"
+        rm "$work/eval/steps/$name-$step.safetensors"
+    done
+done
+
 # 5. Baseline: a linear regressor on frozen features of an untrained V, fitted on the same 100
 # (per-angle regression has no meaning for a full-circle azimuth, so heads only).
 if [[ $category == head ]]; then
@@ -183,5 +203,5 @@ methods_csv=$(IFS=,; echo "${methods[*]}")
 python3 scripts/python/results_table.py --work "$work" --minutes "$minutes" --preset "$preset" \
     --category "$category" --methods "$methods_csv" --calibration "$calibration" \
     --script "scripts/reproduce$([[ $category == car ]] && echo -cars).sh" --images "$report" \
-    > "docs/$report.md"
+    --out "docs/$report.md"
 echo "wrote docs/$report.md" >&2
