@@ -163,9 +163,12 @@ def main() -> None:
     out.append("|---|---|")
     log = work / "commands.log"
     if log.exists():
+        # A rerun repeats the cheap commands (calibration); each is listed once, at its last time.
+        wall = {}
         for line in log.read_text().splitlines():
             cmd, _, secs = line.rpartition("\t")
-            out.append(f"| `{cmd}` | {secs} |")
+            wall[cmd] = secs
+        out.extend(f"| `{cmd}` | {secs} |" for cmd, secs in wall.items())
     existing = args.out.read_text() if args.out.exists() else ""
     merged = merge("\n".join(out), existing)
     tmp = args.out.with_name(args.out.name + ".tmp")

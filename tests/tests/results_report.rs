@@ -1,6 +1,6 @@
 //! `scripts/python/results_table.py`, which writes the reproduction's report: a rerun replaces
 //! only the generated section and keeps the analysis written by hand, and the error-by-step
-//! table lists every scored checkpoint.
+//! table lists every scored checkpoint, and the commands table lists each command once.
 
 use std::fs;
 use std::path::Path;
@@ -30,11 +30,8 @@ fn work_folder(dir: &Path, final_mae: f64) {
     fs::write(dir.join("eval/steps/full-1000.json"), score(21.5)).unwrap();
     fs::write(dir.join("eval/steps/full-2000.json"), score(17.25)).unwrap();
     fs::write(dir.join("runs/full/metrics.jsonl"), "{}\n{}\n{}\n").unwrap();
-    fs::write(
-        dir.join("commands.log"),
-        "ssv-train train --minutes 1\t60\n",
-    )
-    .unwrap();
+    let log = "ssv-train train --minutes 1\t60\nssv-train calibrate\t1\nssv-train calibrate\t2\n";
+    fs::write(dir.join("commands.log"), log).unwrap();
 }
 
 fn write_report(work: &Path, out: &Path) {
@@ -73,6 +70,10 @@ fn rerun_replaces_the_generated_section_and_keeps_the_analysis() {
         first.contains("| 2000 | 17.2 (18.2 / 17.2 / 16.2) |"),
         "{first}"
     );
+
+    // A command run twice (a rerun's calibration) is listed once, with its last wall time.
+    assert_eq!(first.matches("ssv-train calibrate").count(), 1, "{first}");
+    assert!(first.contains("| `ssv-train calibrate` | 2 |"), "{first}");
 
     let analysis = "\n## Analysis (written by hand)\n\nS draws faces.\n";
     fs::write(&report, format!("{first}{analysis}")).unwrap();
