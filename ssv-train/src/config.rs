@@ -31,6 +31,11 @@ pub struct TrainConfig {
     /// images lack early in training and which V otherwise reads as a viewpoint (a head
     /// shifted sideways as a tilt; `docs/results.md`).
     pub sv_shift: f64,
+    /// `L_imc` reaches V only through its style estimate: S redraws the real image from V's
+    /// detached viewpoint (false: the paper's way). Not in the paper: where S cannot draw a
+    /// real image's appearance by style, the full gradient moves V's viewpoint to draw it
+    /// instead. Measured in `docs/results.md`.
+    pub imc_style_only: bool,
 }
 
 impl Default for TrainConfig {
@@ -46,6 +51,7 @@ impl Default for TrainConfig {
             perceptual: PerceptualConfig::default(),
             gradient_penalty_every: 1,
             sv_shift: 0.0,
+            imc_style_only: false,
         }
     }
 }

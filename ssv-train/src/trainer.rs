@@ -392,7 +392,10 @@ impl Trainer {
             }
         }
         if on.imc {
-            let (cos, sin) = out_real.heads.cos_sin()?;
+            let (mut cos, mut sin) = out_real.heads.cos_sin()?;
+            if cfg.imc_style_only {
+                (cos, sin) = (cos.detach(), sin.detach());
+            }
             let rotations = rotation_matrices_from_cos_sin(&cos, &sin)?;
             let reconstructed = self.s_frozen.forward(&rotations, &out_real.style)?;
             let imc = losses::l_imc(self.phi.as_ref(), real, &reconstructed)?;

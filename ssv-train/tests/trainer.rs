@@ -263,3 +263,30 @@ fn init_copies_weights_into_a_fresh_run() {
         .to_string();
     assert!(err.contains("other network sizes"), "{err}");
 }
+
+#[test]
+fn a_style_only_imc_leaves_the_viewpoint_heads_alone() {
+    let moved = |style_only: bool| {
+        let mut cfg = config();
+        (cfg.losses.dis, cfg.losses.sv, cfg.losses.sym) = (false, false, false);
+        cfg.imc_style_only = style_only;
+        let mut t = Trainer::new(ModelConfig::tiny(), cfg, 1, &CPU).unwrap();
+        let before = v_tensors(&t);
+        let (real, mirrored) = batch(0, 4, t.model_config().v.resolution);
+        let (_, terms) = t.v_step(&real, &mirrored).unwrap();
+        assert!(terms.contains_key("L_imc"));
+        let after = v_tensors(&t);
+        let changed = |head: &str| {
+            let names: Vec<_> = before.keys().filter(|k| k.contains(head)).collect();
+            assert!(!names.is_empty(), "no tensor named {head}");
+            names.iter().any(|k| before[*k] != after[*k])
+        };
+        (
+            changed("style."),
+            changed("elevation."),
+            changed("azimuth."),
+        )
+    };
+    assert_eq!(moved(false), (true, true, true));
+    assert_eq!(moved(true), (true, false, false));
+}
