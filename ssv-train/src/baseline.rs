@@ -15,9 +15,7 @@
 //! exactly the intercept's, the scaling is a fixed reparametrisation.
 
 use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use ssv_core::checkpoint::prefix;
 use ssv_core::{Checkpoint, ModelConfig, Viewpoint, ViewpointNet};
 use ssv_infer::preprocess::to_tensor;
 
@@ -25,7 +23,6 @@ use crate::calibrate::BATCH_SIZE;
 use crate::error::{Result, TrainError};
 use crate::labeled::{prepared_batches, LabeledFolder, Skipped};
 use crate::metrics::{self, EvalReport};
-use crate::sampling::{self, Purpose};
 
 /// The grid's steps per decade and its span: `lambda = c * 10^(k / 2)` for `k` in
 /// `-6..=8`, `c` the mean diagonal of `K` (the number of non-constant features, once
@@ -207,12 +204,7 @@ fn centre(m: &DMatrix<f64>) -> (DMatrix<f64>, DVector<f64>) {
 /// V as a training run with `seed` starts it (`Trainer::new`'s draw of V's weights), without S.
 pub fn untrained_checkpoint(model: &ModelConfig, seed: u64, device: &Device) -> Result<Checkpoint> {
     model.validate().map_err(TrainError::Config)?;
-    let vars = VarMap::new();
-    ViewpointNet::new(
-        &model.v,
-        VarBuilder::from_varmap(&vars, DType::F32, device).pp(prefix::V),
-    )?;
-    crate::trainer::reseed_normal_weights(&vars, &mut sampling::rng(seed, 0, Purpose::Init))?;
+    let (vars, _) = crate::trainer::seeded_viewpoint_net(&model.v, seed, device)?;
     let tensors = crate::trainer::detached_tensors(&vars);
     Ok(Checkpoint::new(model.clone(), tensors))
 }

@@ -10,23 +10,21 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use ssv_core::checkpoint::{prefix, write_atomic};
+use ssv_core::checkpoint::write_atomic;
 use ssv_core::viewpoint::{viewpoint_loss, ViewpointTargets};
-use ssv_core::{Checkpoint, ModelConfig, Viewpoint, ViewpointNet};
+use ssv_core::{Checkpoint, ModelConfig, Viewpoint};
 use ssv_infer::preprocess::{load_image, prepare};
 
 use crate::config::AdamConfig;
 use crate::data::rgb_to_chw;
 use crate::error::{Result, TrainError};
 use crate::optim::Adam;
-use crate::sampling::{rng, Purpose};
-use crate::trainer::{detached_tensors, reseed_normal_weights};
+use crate::trainer::{detached_tensors, seeded_viewpoint_net};
 
 /// Settings of a supervised run.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -201,12 +199,7 @@ pub fn train(
         path: out.into(),
         source,
     })?;
-    let vars = VarMap::new();
-    let v = ViewpointNet::new(
-        &model.v,
-        VarBuilder::from_varmap(&vars, DType::F32, device).pp(prefix::V),
-    )?;
-    reseed_normal_weights(&vars, &mut rng(seed, 0, Purpose::Init))?;
+    let (vars, v) = seeded_viewpoint_net(&model.v, seed, device)?;
     let mut opt = Adam::new(&vars, config.adam.clone(), |_| 1.0)?;
     let model_path = out.join("v-latest.safetensors");
     let metrics_path = out.join("metrics.jsonl");

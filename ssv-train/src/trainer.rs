@@ -15,7 +15,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use ssv_core::checkpoint::{prefix, Checkpoint};
 use ssv_core::rotation::rotation_matrices_from_cos_sin;
-use ssv_core::{ModelConfig, SConfig, SynthesisNet, ViewpointNet};
+use ssv_core::{ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
 
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
@@ -524,10 +524,25 @@ fn frozen_view(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
     VarBuilder::from_tensors(tensors, DType::F32, device)
 }
 
+/// V alone with the weights a training run with `seed` starts it from ([`Trainer::new`] draws
+/// V first from the same stream), and the variables that hold them: the supervised bound and
+/// the frozen-feature baseline start where SSV does.
+pub(crate) fn seeded_viewpoint_net(
+    config: &VConfig,
+    seed: u64,
+    device: &Device,
+) -> Result<(VarMap, ViewpointNet)> {
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, device).pp(prefix::V);
+    let v = ViewpointNet::new(config, vb)?;
+    reseed_normal_weights(&vars, &mut sampling::rng(seed, 0, Purpose::Init))?;
+    Ok((vars, v))
+}
+
 /// Redraws every N(0, 1)-initialised variable (equalized-lr weights end in `weight`; S's
 /// learned constant) from `rng`, in name order, so that initialisation follows the run's seed
 /// (candle's own CPU generator cannot be seeded).
-pub(crate) fn reseed_normal_weights(vars: &VarMap, rng: &mut impl rand::Rng) -> Result<()> {
+fn reseed_normal_weights(vars: &VarMap, rng: &mut impl rand::Rng) -> Result<()> {
     let data = vars.data().lock().expect("VarMap lock poisoned");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
