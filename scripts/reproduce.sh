@@ -178,6 +178,26 @@ for name in "${methods[@]}"; do
     done
 done
 
+# Does S draw the viewpoint it is given? Each self-supervised run's last S draws 1,000 images at
+# viewpoints sampled from its ranges (`ssv-train sample`); the supervised V, calibrated on 100 of
+# them, reads the rest. An S that turns the head scores near the supervised V's own error; one
+# that draws an angle as something else (more hair for a higher elevation) scores near the mean.
+mkdir -p "$work/eval/s-views"
+for name in "${methods[@]}"; do
+    [[ $name == supervised ]] && continue
+    score=$work/eval/s-views/$name.json
+    [[ -f $score ]] && continue
+    ckpt=$(ls "$work/runs/$name"/ckpt-*.safetensors | sort -V | tail -1)
+    drawn=$work/s-views/$name
+    rm -rf "$drawn"
+    "$bin/ssv-train" sample --model "$ckpt" --n 1000 --seed "$seed" --out "$drawn"
+    "$bin/ssv-train" calibrate --model "$work/runs/supervised/v-latest.safetensors" \
+        --labeled "$drawn" --n 100 --seed "$seed" --method "$calibration" \
+        --out "$drawn/judge.safetensors" > /dev/null
+    "$bin/ssv-train" eval --model "$drawn/judge.safetensors" --labeled "$drawn" --json > "$score.tmp"
+    mv "$score.tmp" "$score"
+done
+
 # 5. Baseline: a linear regressor on frozen features of an untrained V, fitted on the same 100
 # (per-angle regression has no meaning for a full-circle azimuth, so heads only).
 if [[ $category == head ]]; then

@@ -38,11 +38,12 @@ def safetensors_metadata(path: pathlib.Path) -> dict:
         return json.loads(f.read(n)).get("__metadata__", {})
 
 
-def mean_predictor(work: pathlib.Path) -> dict:
-    """MAE of always answering the mean angle of the calibration images (SSV-Full's draw)."""
-    calibration = json.loads(safetensors_metadata(work / "runs" / "full" / "v-cal.safetensors")["ssv.calibration"])
+def mean_predictor(folder: pathlib.Path, calibrated: pathlib.Path) -> dict:
+    """MAE on a labeled folder of always answering the mean angle of the images `calibrated`
+    (a calibrated checkpoint) was fitted on, over the other images."""
+    calibration = json.loads(safetensors_metadata(calibrated)["ssv.calibration"])
     used = set(calibration["images"])
-    with open(work / "test" / "labels.csv", newline="") as f:
+    with open(folder / "labels.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     keys = ["azimuth", "elevation", "tilt"]
     fit = [r for r in rows if r["file"] in used]
@@ -79,6 +80,44 @@ def by_step(work: pathlib.Path, methods: list) -> list:
         out.append(f"| {step} | " + " | ".join(cells) + " |")
     out.append("")
     return out
+
+
+def s_views(work: pathlib.Path, methods: list, linear: bool) -> list:
+    """The table of how well the supervised V reads each S's sampled viewpoints, or nothing."""
+    trained = [(k, label) for k, label in ROWS if k in methods and k not in ("baseline", "supervised")]
+    rows = []
+    for key, label in trained:
+        path = work / "eval" / "s-views" / f"{key}.json"
+        if not path.exists():
+            continue
+        r = json.loads(path.read_text())
+        m = r["mae_deg"]
+        mean = "-"  # the mean of a full-circle azimuth is no reference
+        try:
+            if linear:
+                ref = mean_predictor(work / "s-views" / key, work / "s-views" / key / "judge.safetensors")["mae_deg"]
+                mean = f"{ref['azimuth']:.1f} / {ref['elevation']:.1f} / {ref['tilt']:.1f}"
+        except (OSError, KeyError, ValueError):
+            pass
+        rows.append(f"| {label} | {m['azimuth']:.1f} | {m['elevation']:.1f} | {m['tilt']:.1f} "
+                    f"| **{m['mean']:.1f}** | {r['median_geodesic_deg']:.1f} | {mean} |")
+    if not rows:
+        return []
+    sup = work / "eval" / "supervised.json"
+    own = ""
+    if sup.exists():
+        m = json.loads(sup.read_text())["mae_deg"]
+        own = (f" On the real test images the same V scores {m['azimuth']:.1f} / {m['elevation']:.1f} / "
+               f"{m['tilt']:.1f}.")
+    return ["## Does S draw the viewpoint it is given?\n",
+            "Each run's last S drew 1,000 images at viewpoints sampled from its ranges "
+            "(`ssv-train sample`); the supervised V, calibrated on 100 of them, read the other 900. "
+            "An S that turns the head as asked scores near the supervised V's own error; an angle "
+            "that S draws as something else scores near the mean-angle reference (last column, "
+            f"azimuth / elevation / tilt).{own}\n",
+            "| S of | Azimuth | Elevation | Tilt | MAE | median geodesic | mean angle (reference) |",
+            "|---|---|---|---|---|---|---|",
+            *rows, ""]
 
 
 def merge(generated: str, existing: str) -> str:
@@ -125,7 +164,7 @@ def main() -> None:
     if args.calibration == "linear":
         # The mean angle is a meaningful reference only where angles do not wrap around.
         try:
-            m = mean_predictor(work)["mae_deg"]
+            m = mean_predictor(work / "test", work / "runs" / "full" / "v-cal.safetensors")["mae_deg"]
             out.append(
                 f"| Mean angle of the 100 calibration images (reference) | {m['azimuth']:.1f} "
                 f"| {m['elevation']:.1f} | {m['tilt']:.1f} | **{m['mean']:.1f}** | - | - | 900 | - |"
@@ -149,6 +188,7 @@ def main() -> None:
         )
     out.append("\nErrors in degrees (MAE per angle and their mean).\n")
     out.extend(by_step(work, methods))
+    out.extend(s_views(work, methods, args.calibration == "linear"))
 
     out.append("## SSV-Full run\n")
     out.append("Samples of the moving-average S at the end of the run, and sweeps of one angle at a fixed style:\n")

@@ -22,6 +22,7 @@ pub mod metrics;
 pub mod optim;
 pub mod perceptual;
 pub mod run;
+pub mod samples;
 pub mod sampling;
 pub mod session;
 pub mod supervised;

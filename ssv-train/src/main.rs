@@ -179,6 +179,24 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write S's images at sampled viewpoints as a labeled folder (images/, labels.csv), so
+    /// that a V can be scored on them: how faithfully S draws the viewpoint it is given
+    Sample {
+        /// A run checkpoint (ckpt-STEP.safetensors of a training run)
+        #[arg(long, value_name = "CKPT.safetensors")]
+        model: PathBuf,
+        /// Number of images
+        #[arg(long, default_value_t = 1000)]
+        n: usize,
+        /// Seeds the viewpoints and styles
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A new folder
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceKind,
+    },
     /// Render a labeled synthetic collection: DIR/images/*.png and DIR/labels.csv
     Synth {
         /// head or car
@@ -359,6 +377,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
             },
             &device(kind)?,
         ),
+        Command::Sample {
+            model,
+            n,
+            seed,
+            out,
+            device: kind,
+        } => {
+            let report = ssv_train::samples::write_samples(&model, n, seed, &out, &device(kind)?)?;
+            eprintln!(
+                "wrote {} images of S at step {} and {}",
+                report.images,
+                report.step,
+                report.labels.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Synth {
             category,
             n,

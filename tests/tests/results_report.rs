@@ -1,6 +1,7 @@
 //! `scripts/python/results_table.py`, which writes the reproduction's report: a rerun replaces
 //! only the generated section and keeps the analysis written by hand, and the error-by-step
-//! table lists every scored checkpoint, and the commands table lists each command once.
+//! table lists every scored checkpoint, the S-views table scores S's samples beside the mean
+//! angle, and the commands table lists each command once.
 
 use std::fs;
 use std::path::Path;
@@ -30,8 +31,31 @@ fn work_folder(dir: &Path, final_mae: f64) {
     fs::write(dir.join("eval/steps/full-1000.json"), score(21.5)).unwrap();
     fs::write(dir.join("eval/steps/full-2000.json"), score(17.25)).unwrap();
     fs::write(dir.join("runs/full/metrics.jsonl"), "{}\n{}\n{}\n").unwrap();
+    // S's samples read by the supervised V: a score, S's labels and the judge's calibration
+    // images (the two with azimuth 10 and 20; the others, 30 and 40, are scored).
+    let drawn = dir.join("s-views/full");
+    fs::create_dir_all(dir.join("eval/s-views")).unwrap();
+    fs::create_dir_all(&drawn).unwrap();
+    fs::write(dir.join("eval/s-views/full.json"), score(9.0)).unwrap();
+    let labels = "file,azimuth_deg,elevation_deg,tilt_deg\n\
+                  images/0.png,10,0,1\nimages/1.png,20,0,1\nimages/2.png,30,5,1\nimages/3.png,40,-5,1\n";
+    fs::write(drawn.join("labels.csv"), labels).unwrap();
+    fs::write(
+        drawn.join("judge.safetensors"),
+        safetensors_with_metadata(&json!({"ssv.calibration":
+            json!({"images": ["images/0.png", "images/1.png"]}).to_string()})),
+    )
+    .unwrap();
     let log = "ssv-train train --minutes 1\t60\nssv-train calibrate\t1\nssv-train calibrate\t2\n";
     fs::write(dir.join("commands.log"), log).unwrap();
+}
+
+/// A safetensors file with no tensors and the given `__metadata__`.
+fn safetensors_with_metadata(metadata: &serde_json::Value) -> Vec<u8> {
+    let header = json!({ "__metadata__": metadata }).to_string();
+    let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+    bytes.extend_from_slice(header.as_bytes());
+    bytes
 }
 
 fn write_report(work: &Path, out: &Path) {
@@ -71,6 +95,11 @@ fn rerun_replaces_the_generated_section_and_keeps_the_analysis() {
         "{first}"
     );
 
+    // S's viewpoints as the supervised V reads them, beside the mean angle of S's own labels.
+    assert!(
+        first.contains("| SSV-Full | 10.0 | 9.0 | 8.0 | **9.0** | 18.0 | 20.0 / 5.0 / 0.0 |"),
+        "{first}"
+    );
     // A command run twice (a rerun's calibration) is listed once, with its last wall time.
     assert_eq!(first.matches("ssv-train calibrate").count(), 1, "{first}");
     assert!(first.contains("| `ssv-train calibrate` | 2 |"), "{first}");
