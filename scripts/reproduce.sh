@@ -9,7 +9,8 @@
 #   scripts/reproduce.sh [--category head|car] [--minutes M] [--preset P] [--work DIR] [--train-n N] [--seed K] [--jobs 1|2]
 #
 # Writes the generated section of docs/results.md (cars: docs/results-cars.md: the table, the error
-# of every checkpoint, the commands, the wall times; the text after the section is kept) and
+# of every checkpoint, how well the supervised V reads each run's S, the commands, the wall times;
+# the text after the section is kept) and
 # docs/results/ (cars: docs/results-cars/: the SSV-Full run's sample grid, viewpoint sweeps and
 # loss curves). With the defaults (25 minutes per run, two runs at a time) about an hour on a
 # 2-core CPU (cars: half an hour); the work folder keeps every run, its log and its evaluation for
@@ -113,7 +114,9 @@ export RAYON_NUM_THREADS=$threads CANDLE_NUM_THREADS=1
 train_ssv() {
     local name=$1
     if [[ ! -f $work/runs/$name/v-latest.safetensors ]]; then
-        rm -rf "$work/runs/$name"
+        # A new run: the scores of an earlier one must not be reported as its own.
+        rm -rf "$work/runs/$name" "$work/s-views/$name" "$work/eval/s-views/$name.json"
+        rm -f "$work/eval/steps/$name-"*.json
         run "$bin/ssv-train" train --data "$work/train/images" --preset "$preset" \
             --out "$work/runs/$name" --minutes "$minutes" --seed "$seed" \
             --config "$work/configs/$name.json" --checkpoint-every 1000 --keep 100 \
