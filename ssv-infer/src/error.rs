@@ -81,3 +81,54 @@ impl InferError {
         }
     }
 }
+
+/// `error` and its causes as one line, `message: cause: ...`, leaving out each cause that the
+/// text before it already says: the typed errors of these crates name their source in their
+/// own message, so the plain chain (anyhow's `{:#}`) would print it twice.
+pub fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = error.to_string();
+    let mut cause = error.source();
+    while let Some(e) = cause {
+        let text = e.to_string();
+        if !line.contains(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+        cause = e.source();
+    }
+    line
+}
+
+#[cfg(test)]
+mod error_chain_tests {
+    use super::error_chain;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: {source}")]
+    struct Named {
+        path: String,
+        source: std::io::Error,
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("loading the model")]
+    struct Outer(#[source] Named);
+
+    #[test]
+    fn a_cause_already_in_the_message_is_not_repeated() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let named = Named {
+            path: "m.safetensors".into(),
+            source: io,
+        };
+        assert_eq!(error_chain(&named), "m.safetensors: no such file");
+        // A cause the message does not say is kept.
+        assert_eq!(
+            error_chain(&Outer(Named {
+                path: "m.safetensors".into(),
+                source: std::io::Error::other("denied"),
+            })),
+            "loading the model: m.safetensors: denied"
+        );
+    }
+}

@@ -126,7 +126,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => run_bench(args),
     };
     result.unwrap_or_else(|e| {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", ssv_infer::error::error_chain(e.as_ref()));
         ExitCode::from(2)
     })
 }

@@ -14,6 +14,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
+use ssv_infer::error::error_chain;
 use ssv_train::calibrate::{self, CalibrateOptions, Method};
 use ssv_train::config::AdamConfig;
 use ssv_train::labeled::{LabeledFolder, Skipped};
@@ -253,14 +254,14 @@ fn main() -> ExitCode {
     // thread of its own that reads it set: without that it would be silently wrong.
     std::env::remove_var("CANDLE_GRAD_DO_NOT_DETACH");
     if let Err(e) = ssv_train::losses::detach_backward_on_this_thread() {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_chain(&e));
         return ExitCode::FAILURE;
     }
     std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }
