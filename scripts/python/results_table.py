@@ -56,9 +56,14 @@ def mean_predictor(folder: pathlib.Path, calibrated: pathlib.Path) -> dict:
     return {"n": len(scored), "mae_deg": mae}
 
 
+def self_supervised(methods: list) -> list:
+    """The (key, label) rows of the SSV runs among `methods`: those with checkpoints and an S."""
+    return [(k, label) for k, label in ROWS if k in methods and k not in ("baseline", "supervised")]
+
+
 def by_step(work: pathlib.Path, methods: list) -> list:
     """The error-by-step table from eval/steps/NAME-STEP.json (one per checkpoint), or nothing."""
-    trained = [(k, label) for k, label in ROWS if k in methods and k not in ("baseline", "supervised")]
+    trained = self_supervised(methods)
     scores = {}
     for key, _ in trained:
         for path in (work / "eval" / "steps").glob(f"{key}-*.json"):
@@ -84,7 +89,7 @@ def by_step(work: pathlib.Path, methods: list) -> list:
 
 def s_views(work: pathlib.Path, methods: list, linear: bool) -> list:
     """The table of how well the supervised V reads each S's sampled viewpoints, or nothing."""
-    trained = [(k, label) for k, label in ROWS if k in methods and k not in ("baseline", "supervised")]
+    trained = self_supervised(methods)
     rows = []
     for key, label in trained:
         path = work / "eval" / "s-views" / f"{key}.json"

@@ -21,8 +21,8 @@ use crate::error::{Result, TrainError};
 use crate::labeled::LABELS_FILE;
 use crate::sampling::Synthetic;
 use crate::synth::{image_file, LABELS_HEADER};
-use crate::trainer::keys;
-use crate::{visuals, TrainConfig, Trainer};
+use crate::trainer::saved_config;
+use crate::{visuals, Trainer};
 
 /// Images rendered per forward pass of S.
 const BATCH: usize = 32;
@@ -49,22 +49,6 @@ pub fn write_samples(
     if n == 0 {
         return Err(TrainError::Config("--n must be at least 1".into()));
     }
-    let checkpoint = Checkpoint::load(model, device)?;
-    let config: TrainConfig = match checkpoint.extra_metadata.get(keys::CONFIG) {
-        Some(json) => serde_json::from_str(json).map_err(|e| TrainError::Run {
-            path: model.into(),
-            reason: format!("metadata {}: {e}", keys::CONFIG),
-        })?,
-        None => {
-            return Err(TrainError::Run {
-                path: model.into(),
-                reason: "not a run checkpoint (no training config in its metadata); \
-                         S's samples need the ckpt-STEP.safetensors of a training run"
-                    .into(),
-            })
-        }
-    };
-    let trainer = Trainer::resume(&checkpoint, config, device)?;
     let labels = out.join(LABELS_FILE);
     let images = out.join("images");
     let io = |path: &Path| {
@@ -77,6 +61,21 @@ pub fn write_samples(
             reason: format!("already holds {LABELS_FILE}; give a new folder"),
         });
     }
+    let checkpoint = Checkpoint::load(model, device)?;
+    let not_a_run = |reason: String| TrainError::Run {
+        path: model.into(),
+        reason,
+    };
+    let config = saved_config(&checkpoint)
+        .map_err(|e| not_a_run(e.to_string()))?
+        .ok_or_else(|| {
+            not_a_run(
+                "not a run checkpoint (no training config in its metadata); \
+                 S's samples need the ckpt-STEP.safetensors of a training run"
+                    .into(),
+            )
+        })?;
+    let trainer = Trainer::resume(&checkpoint, config, device)?;
     std::fs::create_dir_all(&images).map_err(io(&images))?;
 
     let s = trainer.synthesis_ema();

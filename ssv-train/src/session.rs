@@ -17,7 +17,7 @@ use crate::data::{ImageFolder, Loader};
 use crate::error::{Result, TrainError};
 use crate::run::Run;
 use crate::sampling::{self, Purpose, Synthetic};
-use crate::trainer::{keys, Trainer};
+use crate::trainer::{saved_config, Trainer};
 use crate::visuals;
 
 /// What `ssv-train train` was asked to do.
@@ -112,7 +112,7 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
                 .overrides
                 .config
                 .clone()
-                .or_else(|| saved_config(ckpt))
+                .or_else(|| saved_config(ckpt).ok().flatten())
                 .unwrap_or_else(|| options.config.clone());
             if let Some(lr) = options.overrides.lr {
                 config.adam.lr = lr;
@@ -226,10 +226,6 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
         interrupted: interrupted || stop.load(Ordering::SeqCst),
         skipped_images: folder.skipped(),
     })
-}
-
-fn saved_config(ckpt: &Checkpoint) -> Option<TrainConfig> {
-    serde_json::from_str(ckpt.extra_metadata.get(keys::CONFIG)?).ok()
 }
 
 fn progress_bar(options: &TrainOptions, first: u64, total: u64) -> ProgressBar {

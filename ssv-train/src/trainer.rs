@@ -58,6 +58,18 @@ impl TrainState {
     }
 }
 
+/// The training config a run checkpoint's metadata holds (`None`: a weights-only checkpoint).
+pub fn saved_config(checkpoint: &Checkpoint) -> Result<Option<TrainConfig>> {
+    checkpoint
+        .extra_metadata
+        .get(keys::CONFIG)
+        .map(|s| {
+            serde_json::from_str(s)
+                .map_err(|e| TrainError::Config(format!("{}: {e}", keys::CONFIG)))
+        })
+        .transpose()
+}
+
 /// Every loss term of one step (unweighted, by name) and the two weighted totals.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepLosses {
