@@ -47,26 +47,24 @@ pub struct TrainState {
 impl TrainState {
     /// The training state a checkpoint's metadata holds (`None`: a weights-only checkpoint).
     pub fn of(checkpoint: &Checkpoint) -> Result<Option<Self>> {
-        checkpoint
-            .extra_metadata
-            .get(keys::STATE)
-            .map(|s| {
-                serde_json::from_str(s)
-                    .map_err(|e| TrainError::Config(format!("{}: {e}", keys::STATE)))
-            })
-            .transpose()
+        metadata_json(checkpoint, keys::STATE)
     }
 }
 
 /// The training config a run checkpoint's metadata holds (`None`: a weights-only checkpoint).
 pub fn saved_config(checkpoint: &Checkpoint) -> Result<Option<TrainConfig>> {
+    metadata_json(checkpoint, keys::CONFIG)
+}
+
+/// The JSON value of metadata `key`, parsed (`None` where the checkpoint lacks it).
+fn metadata_json<T: serde::de::DeserializeOwned>(
+    checkpoint: &Checkpoint,
+    key: &str,
+) -> Result<Option<T>> {
     checkpoint
         .extra_metadata
-        .get(keys::CONFIG)
-        .map(|s| {
-            serde_json::from_str(s)
-                .map_err(|e| TrainError::Config(format!("{}: {e}", keys::CONFIG)))
-        })
+        .get(key)
+        .map(|s| serde_json::from_str(s).map_err(|e| TrainError::Config(format!("{key}: {e}"))))
         .transpose()
 }
 
