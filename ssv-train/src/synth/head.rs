@@ -87,7 +87,7 @@ impl HeadStyle {
             hair = pick(rng, &HAIR_COLOURS);
         }
         let hair = jitter(rng, hair, 0.04);
-        let lips = lerp3(skin, [0.70, 0.25, 0.25], rng.random_range(0.3..0.6));
+        let lips = lerp3(skin, [0.60, 0.18, 0.20], rng.random_range(0.5..0.8));
         let shirt = [
             rng.random_range(0.1..0.9),
             rng.random_range(0.1..0.9),
@@ -196,6 +196,10 @@ impl HeadStyle {
         let s = self.skull;
         let skin = Material::shiny(self.skin, 0.12, 12.0);
         let hair = Material::shiny(self.hair, 0.15, 8.0);
+        // Brows and lashes darker than the hair, as on real faces, so that the eyes read as a
+        // dark band even at 32 px (where a white eye is one pixel).
+        let brows = Material::matte(lerp3(self.hair, [0.05, 0.04, 0.03], 0.55));
+        let lashes = Material::matte([0.06, 0.04, 0.03]);
         let none = nalgebra::Matrix3::identity();
         let mut mesh = Mesh::new();
 
@@ -217,7 +221,7 @@ impl HeadStyle {
         // Eyes, eyebrows and ears: built on the +x side and mirrored.
         let mut side = Mesh::new();
         let (ex, ey) = (self.eye_spacing, self.eye_height);
-        let er = 0.075 * self.eye_size;
+        let er = 0.095 * self.eye_size;
         let ez = self.face_z(ex, ey) + 0.55 * er;
         side.extend(&ellipsoid(
             Vec3::new(ex, ey, ez),
@@ -228,7 +232,7 @@ impl HeadStyle {
         ));
         side.extend(&ellipsoid(
             Vec3::new(ex, ey, ez - 0.82 * er),
-            Vec3::new(0.62 * er, 0.62 * er, 0.3 * er),
+            Vec3::new(0.7 * er, 0.7 * er, 0.3 * er),
             &none,
             12,
             |d| {
@@ -240,13 +244,21 @@ impl HeadStyle {
                 }
             },
         ));
-        let by = ey - 0.13 * self.eye_size;
+        // The upper lid's lashes: a dark line along the top of the eye.
+        side.extend(&ellipsoid(
+            Vec3::new(ex, ey - 0.6 * er, ez - 0.35 * er),
+            Vec3::new(1.45 * er, 0.3 * er, 0.7 * er),
+            &none,
+            12,
+            |_| lashes,
+        ));
+        let by = ey - 0.17 * self.eye_size;
         side.extend(&ellipsoid(
             Vec3::new(ex + 0.01, by, self.face_z(ex, by) + 0.01),
-            Vec3::new(0.13, 0.025, 0.04),
+            Vec3::new(0.15, 0.042, 0.05),
             &rotation_z(-0.12),
             12,
-            |_| hair,
+            |_| brows,
         ));
         let ear = self.ear_size;
         side.extend(&ellipsoid(
@@ -276,11 +288,22 @@ impl HeadStyle {
             16,
             |_| skin,
         ));
+        let nostril = Material::matte(lerp3(self.skin, [0.0, 0.0, 0.0], 0.75));
+        let tip_z = self.face_z(0.0, tip_y) - 0.06 * np;
+        let mut nostrils = Mesh::new();
+        nostrils.extend(&ellipsoid(
+            Vec3::new(0.045 * nw, tip_y + 0.05, tip_z + 0.01),
+            Vec3::new(0.042, 0.022, 0.04),
+            &none,
+            10,
+            |_| nostril,
+        ));
+        mesh.extend_mirrored(&nostrils);
 
         // Lips: upper and lower, with a dark line between.
         let my = 0.43 + 0.5 * self.chin;
         let mz = self.face_z(0.0, my).min(-0.55) + 0.02;
-        let mw = 0.17 * self.mouth_width;
+        let mw = 0.19 * self.mouth_width;
         let lips = Material::shiny(self.lips, 0.25, 20.0);
         mesh.extend(&ellipsoid(
             Vec3::new(0.0, my - 0.025, mz),
@@ -297,11 +320,11 @@ impl HeadStyle {
             |_| lips,
         ));
         mesh.extend(&cuboid(
-            Vec3::new(-0.95 * mw, my - 0.006, mz - 0.035),
-            Vec3::new(0.95 * mw, my + 0.006, mz + 0.02),
+            Vec3::new(-0.95 * mw, my - 0.014, mz - 0.035),
+            Vec3::new(0.95 * mw, my + 0.014, mz + 0.02),
             &none,
             Vec3::zeros(),
-            |_| Material::matte([0.25, 0.08, 0.08]),
+            |_| Material::matte([0.18, 0.05, 0.05]),
         ));
 
         // Neck and shoulders.
