@@ -31,12 +31,6 @@ pub struct TrainConfig {
     /// images lack early in training and which V otherwise reads as a viewpoint (a head
     /// shifted sideways as a tilt; `docs/results.md`).
     pub sv_shift: f64,
-    /// Negates each of the synthetic images V learns viewpoints from in `L_sv` with this
-    /// probability (0: off, the paper's way); a negated image keeps its viewpoint lesson and
-    /// drops its style one (a negative has no style of S's). Not in the paper: it shows V
-    /// heads whose hair is brighter than their skin, which S rarely draws early in training,
-    /// so that V does not take the brighter side for the face (`docs/results.md`).
-    pub sv_invert: f64,
     /// `L_imc` reaches V only through its style estimate: S redraws the real image from V's
     /// detached viewpoint (false: the paper's way). Not in the paper: where S cannot draw a
     /// real image's appearance by style, the full gradient moves V's viewpoint to draw it
@@ -57,7 +51,6 @@ impl Default for TrainConfig {
             perceptual: PerceptualConfig::default(),
             gradient_penalty_every: 1,
             sv_shift: 0.0,
-            sv_invert: 0.0,
             imc_style_only: false,
         }
     }
@@ -74,12 +67,6 @@ impl TrainConfig {
             return Err(format!(
                 "sv_shift must lie in [0, 0.5), got {}",
                 self.sv_shift
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.sv_invert) {
-            return Err(format!(
-                "sv_invert must lie in [0, 1], got {}",
-                self.sv_invert
             ));
         }
         if self.gradient_penalty_every == 0 {

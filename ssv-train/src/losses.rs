@@ -135,36 +135,6 @@ pub fn l_sv(out: &VOutput, style: &Tensor, targets: &ViewpointTargets) -> Result
     })
 }
 
-/// [`l_sv`] where only the rows `styled` of the batch still show S's style (the others were
-/// changed in a way that keeps their viewpoint only): the style term is their mean, zero when
-/// there are none.
-pub fn l_sv_rows(
-    out: &VOutput,
-    style: &Tensor,
-    targets: &ViewpointTargets,
-    styled: &[bool],
-) -> Result<StyleViewpoint> {
-    if styled.iter().all(|&s| s) {
-        return l_sv(out, style, targets);
-    }
-    let rows: Vec<u32> = (0..styled.len() as u32)
-        .filter(|&i| styled[i as usize])
-        .collect();
-    let style = if rows.is_empty() {
-        out.style.zeros_like()?.sum_all()?
-    } else {
-        let rows = Tensor::new(rows.as_slice(), style.device())?;
-        style_mse(
-            &out.style.index_select(&rows, 0)?,
-            &style.index_select(&rows, 0)?,
-        )?
-    };
-    Ok(StyleViewpoint {
-        style,
-        viewpoint: viewpoint_loss(&out.heads, targets)?,
-    })
-}
-
 /// `L_sv,pair`: [`l_sv`] on the triple batch `(z0, v0), (z0, v1), (z1, v0)` of
 /// [`crate::sampling::PairBatch`], which makes S keep style and viewpoint apart: changing one
 /// factor must leave V's estimate of the other unchanged.

@@ -75,22 +75,6 @@ pub fn shift(rng: &mut impl Rng, images: &Tensor, max_shift: f64) -> Result<Tens
     Tensor::cat(&moved, 0)
 }
 
-/// `images` (B, C, H, W) in [-1, 1], each negated with probability `p`, and which were: a
-/// photometric change that keeps the viewpoint and reverses which parts are bright.
-pub fn invert(rng: &mut impl Rng, images: &Tensor, p: f64) -> Result<(Tensor, Vec<bool>)> {
-    let b = images.dim(0)?;
-    let negated: Vec<bool> = (0..b).map(|_| p > 0.0 && rng.random_bool(p)).collect();
-    if !negated.contains(&true) {
-        return Ok((images.clone(), negated));
-    }
-    let signs: Vec<f32> = negated
-        .iter()
-        .map(|&n| if n { -1.0 } else { 1.0 })
-        .collect();
-    let signs = Tensor::from_vec(signs, (b, 1, 1, 1), images.device())?.to_dtype(images.dtype())?;
-    Ok((images.broadcast_mul(&signs)?, negated))
-}
-
 /// (n, 3, 3) rotation matrices of host viewpoints.
 pub fn rotations(viewpoints: &[Viewpoint], device: &Device) -> Result<Tensor> {
     let angles: Vec<f32> = viewpoints
@@ -212,35 +196,6 @@ mod tests {
             assert_ne!(v[i], v[4 + i], "(z0, v1) changes the viewpoint");
         }
         assert_eq!(b.rotations.dims(), &[12, 3, 3]);
-    }
-
-    #[test]
-    fn inverting_negates_the_images_it_reports() {
-        let dev = Device::Cpu;
-        let values: Vec<f32> = (0..64 * 3 * 2 * 2)
-            .map(|i| (i % 7) as f32 / 7.0 - 0.4)
-            .collect();
-        let images = Tensor::from_vec(values, (64, 3, 2, 2), &dev).unwrap();
-        let original: Vec<Vec<f32>> = images.flatten_from(1).unwrap().to_vec2().unwrap();
-        let (out, negated) = invert(&mut rng(4, 0, Purpose::VStep), &images, 0.5).unwrap();
-        let out: Vec<Vec<f32>> = out.flatten_from(1).unwrap().to_vec2().unwrap();
-        for ((o, x), &n) in out.iter().zip(&original).zip(&negated) {
-            let sign = if n { -1.0 } else { 1.0 };
-            assert!(o.iter().zip(x).all(|(o, x)| *o == sign * x));
-        }
-        let count = negated.iter().filter(|&&n| n).count();
-        assert!(
-            (16..=48).contains(&count),
-            "{count} of 64 negated at p = 0.5"
-        );
-        let (same, none) = invert(&mut rng(4, 0, Purpose::VStep), &images, 0.0).unwrap();
-        assert!(none.iter().all(|&n| !n));
-        assert_eq!(
-            same.flatten_from(1).unwrap().to_vec2::<f32>().unwrap(),
-            original
-        );
-        let (_, all) = invert(&mut rng(4, 0, Purpose::VStep), &images, 1.0).unwrap();
-        assert!(all.iter().all(|&n| n));
     }
 
     #[test]

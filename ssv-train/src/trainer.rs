@@ -386,20 +386,17 @@ impl Trainer {
                 }
             }
             if on.sv {
-                // V's viewpoint lesson on moved and negated copies (its own pass; L_dis keeps
-                // S's images).
-                let changed;
-                let mut styled = vec![true; fake.dim(0)?];
-                let out_fake = if cfg.sv_shift > 0.0 || cfg.sv_invert > 0.0 {
-                    let moved = sampling::shift(&mut rng, &fake, cfg.sv_shift)?;
-                    let (lesson, negated) = sampling::invert(&mut rng, &moved, cfg.sv_invert)?;
-                    styled = negated.iter().map(|&n| !n).collect();
-                    changed = self.v.forward(&lesson)?;
-                    &changed
+                // V's viewpoint lesson on moved copies (its own pass; L_dis keeps S's images).
+                let shifted;
+                let out_fake = if cfg.sv_shift > 0.0 {
+                    shifted = self
+                        .v
+                        .forward(&sampling::shift(&mut rng, &fake, cfg.sv_shift)?)?;
+                    &shifted
                 } else {
                     &out_fake
                 };
-                let sv = losses::l_sv_rows(out_fake, &synth.styles, &synth.targets, &styled)?;
+                let sv = losses::l_sv(out_fake, &synth.styles, &synth.targets)?;
                 totals.add("L_sv.style", &sv.style, w.style)?;
                 totals.add("L_sv.viewpoint", &sv.viewpoint, w.viewpoint)?;
             }

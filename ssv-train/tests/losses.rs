@@ -81,27 +81,6 @@ fn l_sv_by_hand() {
 }
 
 #[test]
-fn l_sv_rows_scores_style_on_the_styled_rows_only() {
-    // V estimates style (1, 1) for both images; S drew them with (0, 1) and (1, 3).
-    let out = output(2, [0.0; 4], &[1.0, 1.0]);
-    let v = Viewpoint::from_deg(60.0, 60.0, 60.0);
-    let targets = ViewpointTargets::new(&[v, v], &CPU).unwrap();
-    let z = Tensor::new(&[[0.0f64, 1.0], [1.0, 3.0]], &CPU).unwrap();
-    let all = losses::l_sv(&out, &z, &targets).unwrap();
-    let style = |styled: &[bool]| {
-        let sv = losses::l_sv_rows(&out, &z, &targets, styled).unwrap();
-        assert_eq!(scalar(&sv.viewpoint), scalar(&all.viewpoint), "{styled:?}");
-        scalar(&sv.style)
-    };
-    // Squared errors: row 0 (1, 0), row 1 (0, 4); each mean is over the kept rows' entries.
-    assert_eq!(style(&[true, true]), scalar(&all.style));
-    assert!((scalar(&all.style) - 1.25).abs() < 1e-12);
-    assert!((style(&[true, false]) - 0.5).abs() < 1e-12);
-    assert!((style(&[false, true]) - 2.0).abs() < 1e-12);
-    assert_eq!(style(&[false, false]), 0.0);
-}
-
-#[test]
 fn l_sym_by_hand() {
     // V predicts class 0 with logits (2, 0, 0, 0) for the image and, unchanged, for its
     // mirror. The mirror's targets flip azimuth and tilt to class 1, keep elevation at 0.

@@ -189,29 +189,6 @@ fn shifting_changes_only_the_viewpoint_lessons() {
 }
 
 #[test]
-fn negating_every_lesson_keeps_its_viewpoint_and_drops_its_style() {
-    let plain = &run(
-        &mut Trainer::new(ModelConfig::tiny(), config(), 4, &CPU).unwrap(),
-        0..1,
-    )[0];
-    let mut cfg = config();
-    cfg.sv_invert = 1.0;
-    let negated = &run(
-        &mut Trainer::new(ModelConfig::tiny(), cfg, 4, &CPU).unwrap(),
-        0..1,
-    )[0];
-    for same in ["L_dis.wasserstein", "L_dis.drift", "L_imc", "L_sym"] {
-        assert_eq!(plain.terms[same], negated.terms[same], "{same}");
-    }
-    assert_ne!(
-        plain.terms["L_sv.viewpoint"],
-        negated.terms["L_sv.viewpoint"]
-    );
-    assert!(plain.terms["L_sv.style"] > 0.0);
-    assert_eq!(negated.terms["L_sv.style"], 0.0);
-}
-
-#[test]
 fn a_lazy_gradient_penalty_runs_on_every_kth_step_only() {
     let mut cfg = config();
     cfg.gradient_penalty_every = 3;
