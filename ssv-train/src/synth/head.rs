@@ -281,15 +281,16 @@ impl HeadStyle {
             |_| skin,
         ));
         let tip_y = ny + 0.15 * nl;
+        let tip_z = self.face_z(0.0, tip_y) - 0.06 * np;
         mesh.extend(&ellipsoid(
-            Vec3::new(0.0, tip_y, self.face_z(0.0, tip_y) - 0.06 * np),
+            Vec3::new(0.0, tip_y, tip_z),
             Vec3::new(0.085 * nw, 0.06, 0.07),
             &none,
             16,
             |_| skin,
         ));
+        // Nostrils under the tip: dark, so that a face seen from below shows them.
         let nostril = Material::matte(lerp3(self.skin, [0.0, 0.0, 0.0], 0.75));
-        let tip_z = self.face_z(0.0, tip_y) - 0.06 * np;
         let mut nostrils = Mesh::new();
         nostrils.extend(&ellipsoid(
             Vec3::new(0.045 * nw, tip_y + 0.05, tip_z + 0.01),
