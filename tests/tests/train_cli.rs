@@ -182,6 +182,28 @@ fn train_resume_and_infer() {
     assert!(fresh.status.success(), "{}", stderr(&fresh));
     assert!(c.join("ckpt-1.safetensors").is_file());
 
+    // A checkpoint whose saved training config does not parse stops the resume, naming the
+    // file, instead of going on with the default config.
+    let d = tmp.path().join("d");
+    std::fs::create_dir_all(&d).unwrap();
+    let mut bytes = std::fs::read(a.join("ckpt-6.safetensors")).unwrap();
+    let header = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let at = bytes[..header]
+        .windows(10)
+        .position(|w| w == b"batch_size")
+        .expect("the saved config names batch_size");
+    // Same length, so the file stays valid safetensors; the config gains an unknown field.
+    bytes[at + 9] = b'X';
+    std::fs::write(d.join("ckpt-6.safetensors"), &bytes).unwrap();
+    let refused = train(&data, &d, &["--steps", "7", "--resume"]);
+    assert!(!refused.status.success());
+    let message = stderr(&refused);
+    assert!(
+        message.contains("ckpt-6.safetensors") && message.contains("batch_sizX"),
+        "{message}"
+    );
+    assert!(!d.join("ckpt-7.safetensors").exists());
+
     // The exported V runs in ssv-infer (exit 1: the broken file is reported, the rest go on).
     let infer = Command::new(common::binary("ssv-infer"))
         .args(["predict", "--recursive", "--model"])
