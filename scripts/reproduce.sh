@@ -61,7 +61,7 @@ case "$category" in
         # Full-circle azimuth, elevation from 35 degrees above to 5 below (negative is above in
         # SPEC's y-down convention; see docs/synthetic-data.md), tilt +-10 degrees.
         ranges='"azimuth": [-3.14159, 3.14159], "elevation": [-0.611, 0.087], "tilt": [-0.175, 0.175]'
-        preset=${preset:-mini}  # as docs/results-cars.md was measured
+        preset=${preset:-mini-16}  # as for heads (above), and as docs/results-cars.md was measured
         ;;
     *) echo "--category must be head or car, got $category" >&2; exit 2 ;;
 esac

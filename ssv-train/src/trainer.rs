@@ -442,7 +442,8 @@ impl Trainer {
         let style_dim = self.s_config.style_dim();
         let synth = match on.sv_pair {
             true => sampling::pair_batch(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
-            false => Synthetic::draw(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
+            // As many images as the triple batch, so that L_adv's batch does not shrink.
+            false => Synthetic::draw(&mut rng, 3 * group, style_dim, &cfg.sampling, &self.device)?,
         };
         let mut totals = Totals::new(self.step);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
