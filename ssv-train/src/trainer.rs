@@ -370,8 +370,13 @@ impl Trainer {
                 .s_frozen
                 .forward(&synth.rotations, &synth.styles)?
                 .detach();
-            let out_fake = self.v.forward(&fake)?;
-            if on.dis {
+            // V's pass on S's images as they are, for L_dis, and for L_sv unless it learns from
+            // moved copies (a pass of its own, below).
+            let out_fake = match on.dis || cfg.sv_shift == 0.0 {
+                true => Some(self.v.forward(&fake)?),
+                false => None,
+            };
+            if let (true, Some(out_fake)) = (on.dis, &out_fake) {
                 let every = cfg.gradient_penalty_every;
                 let eps = self.step.is_multiple_of(every).then_some(&eps);
                 let d = losses::l_dis(&self.v, &out_real.score, &out_fake.score, real, &fake, eps)?;
@@ -386,17 +391,13 @@ impl Trainer {
                 }
             }
             if on.sv {
-                // V's viewpoint lesson on moved copies (its own pass; L_dis keeps S's images).
-                let shifted;
-                let out_fake = if cfg.sv_shift > 0.0 {
-                    shifted = self
+                let out_sv = match out_fake {
+                    Some(out) if cfg.sv_shift == 0.0 => out,
+                    _ => self
                         .v
-                        .forward(&sampling::shift(&mut rng, &fake, cfg.sv_shift)?)?;
-                    &shifted
-                } else {
-                    &out_fake
+                        .forward(&sampling::shift(&mut rng, &fake, cfg.sv_shift)?)?,
                 };
-                let sv = losses::l_sv(out_fake, &synth.styles, &synth.targets)?;
+                let sv = losses::l_sv(&out_sv, &synth.styles, &synth.targets)?;
                 totals.add("L_sv.style", &sv.style, w.style)?;
                 totals.add("L_sv.viewpoint", &sv.viewpoint, w.viewpoint)?;
             }

@@ -186,6 +186,18 @@ fn shifting_changes_only_the_viewpoint_lessons() {
     for differs in ["L_sv.viewpoint", "L_sv.style"] {
         assert_ne!(plain.terms[differs], moved.terms[differs], "{differs}");
     }
+    // Without L_dis, V skips its pass on the unmoved images; the lessons stay the same.
+    let mut cfg = config();
+    cfg.sv_shift = 0.2;
+    cfg.losses.dis = false;
+    let no_dis = &run(
+        &mut Trainer::new(ModelConfig::tiny(), cfg, 4, &CPU).unwrap(),
+        0..1,
+    )[0];
+    assert!(!no_dis.terms.contains_key("L_dis.wasserstein"));
+    for same in ["L_sv.viewpoint", "L_sv.style", "L_imc", "L_sym"] {
+        assert_eq!(no_dis.terms[same], moved.terms[same], "{same}");
+    }
 }
 
 #[test]
