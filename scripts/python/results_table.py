@@ -117,7 +117,7 @@ def s_views(work: pathlib.Path, methods: list, linear: bool) -> list:
     return ["## Does S draw the viewpoint it is given?\n",
             "Each run's last S drew 1,000 images at viewpoints sampled from its ranges "
             "(`ssv-train sample`); the supervised V, calibrated on 100 of them, read the other 900. "
-            "An S that turns the head as asked scores near the supervised V's own error; an angle "
+            "An S that turns the object as asked scores near the supervised V's own error; an angle "
             "that S draws as something else scores near the mean-angle reference (last column, "
             f"azimuth / elevation / tilt).{own}\n",
             "| S of | Azimuth | Elevation | Tilt | MAE | median geodesic | mean angle (reference) |",
