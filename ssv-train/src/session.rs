@@ -110,19 +110,15 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
             }
             // A saved config that does not parse must stop the resume: falling back to the
             // defaults would continue the run with other losses and weights without a word.
-            let saved = match &options.overrides.config {
-                Some(_) => None,
-                None => saved_config(ckpt).map_err(|e| TrainError::Run {
-                    path: path.clone(),
-                    reason: format!("its saved training config cannot be read ({e})"),
-                })?,
+            let mut config = match &options.overrides.config {
+                Some(config) => config.clone(),
+                None => saved_config(ckpt)
+                    .map_err(|e| TrainError::Run {
+                        path: path.clone(),
+                        reason: format!("its saved training config cannot be read ({e})"),
+                    })?
+                    .unwrap_or_else(|| options.config.clone()),
             };
-            let mut config = options
-                .overrides
-                .config
-                .clone()
-                .or(saved)
-                .unwrap_or_else(|| options.config.clone());
             if let Some(lr) = options.overrides.lr {
                 config.adam.lr = lr;
             }
