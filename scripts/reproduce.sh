@@ -13,7 +13,7 @@
 # the text after the section is kept) and
 # docs/results/ (cars: docs/results-cars/: the SSV-Full run's sample grid, viewpoint sweeps and
 # loss curves). With the defaults (25 minutes per run, two runs at a time) about an hour on a
-# 2-core CPU (cars: half an hour); the work folder keeps every run, its log and its evaluation for
+# 2-core CPU (cars, whose third run trains alone: 50 minutes); the work folder keeps every run, its log and its evaluation for
 # inspection, and a rerun skips the steps already done.
 set -euo pipefail
 
@@ -55,7 +55,7 @@ case "$category" in
         ;;
     car)
         work=${work:-target/reproduce-cars}
-        methods=(full supervised)
+        methods=(full late-pair supervised)
         calibration=rotation
         report=results-cars
         # Full-circle azimuth, elevation from 35 degrees above to 5 below (negative is above in
@@ -105,6 +105,10 @@ mkdir -p "$work/configs"
 echo "{$sampling}" > "$work/configs/full.json"
 echo "{$sampling, \"losses\": {\"imc\": false}}" > "$work/configs/no-imc.json"
 echo "{$sampling, \"losses\": {\"imc\": false, \"sym\": false}}" > "$work/configs/no-imc-sym.json"
+# Cars: SSV-Full again, with S's paired lesson from step 3,000 only. From the start it lets S and V
+# agree on a code of their own for the azimuth instead of a turn of the car
+# (docs/results-cars.md); started once S turns the car, it keeps the turn.
+echo "{$sampling, \"sv_pair_from\": 3000}" > "$work/configs/late-pair.json"
 
 # 2-4. Training runs with the same wall-time budget, two at a time with one core each (these
 # small networks gain little from a second thread: two single-threaded runs side by side do
@@ -150,6 +154,7 @@ if [[ $category == head ]]; then
     pair train_no_imc_sym train_supervised
 else
     pair train_full train_supervised
+    train_ssv late-pair
 fi
 
 mkdir -p "$work/eval"

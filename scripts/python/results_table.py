@@ -21,6 +21,7 @@ ROWS = [
     ("no-imc-sym", "SSV without L_imc and L_sym"),
     ("no-imc", "SSV without L_imc"),
     ("full", "SSV-Full"),
+    ("late-pair", "SSV-Full, L_sv,pair from step 3,000"),
     ("supervised", "Supervised V (upper bound)"),
 ]
 

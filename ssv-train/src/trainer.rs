@@ -15,6 +15,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use ssv_core::checkpoint::{prefix, Checkpoint};
 use ssv_core::rotation::rotation_matrices_from_cos_sin;
+use ssv_core::viewpoint::viewpoint_loss;
 use ssv_core::{ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
 
 use crate::config::TrainConfig;
@@ -400,6 +401,12 @@ impl Trainer {
                 let sv = losses::l_sv(&out_sv, &synth.styles, &synth.targets)?;
                 totals.add("L_sv.style", &sv.style, w.style)?;
                 totals.add("L_sv.viewpoint", &sv.viewpoint, w.viewpoint)?;
+                if cfg.sv_negated {
+                    let negated = sampling::shift(&mut rng, &fake, cfg.sv_shift)?.neg()?;
+                    let out = self.v.forward(&negated)?;
+                    let viewpoint = viewpoint_loss(&out.heads, &synth.targets)?;
+                    totals.add("L_sv.negated", &viewpoint, w.viewpoint)?;
+                }
             }
         }
         if on.imc {
@@ -441,19 +448,20 @@ impl Trainer {
         let group = batch_size.div_ceil(3).max(1);
         let mut rng = sampling::rng(self.seed, self.step, Purpose::SStep);
         let style_dim = self.s_config.style_dim();
-        let synth = match on.sv_pair {
+        let sv_pair = on.sv_pair && self.step >= cfg.sv_pair_from;
+        let synth = match sv_pair {
             true => sampling::pair_batch(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
             // As many images as the triple batch, so that L_adv's batch does not shrink.
             false => Synthetic::draw(&mut rng, 3 * group, style_dim, &cfg.sampling, &self.device)?,
         };
         let mut totals = Totals::new(self.step);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
-        if on.adv || on.sv_pair {
+        if on.adv || sv_pair {
             let out = self.v_frozen.forward(&images)?;
             if on.adv {
                 totals.add("L_adv", &losses::l_adv(&out.score)?, 1.0)?;
             }
-            if on.sv_pair {
+            if sv_pair {
                 let pair = losses::l_sv_pair(&out, &synth.styles, &synth.targets)?;
                 totals.add("L_sv,pair.style", &pair.style, w.style)?;
                 totals.add("L_sv,pair.viewpoint", &pair.viewpoint, w.viewpoint)?;
