@@ -36,11 +36,6 @@ pub struct TrainConfig {
     /// real image's appearance by style, the full gradient moves V's viewpoint to draw it
     /// instead. Measured in `docs/results.md`.
     pub imc_style_only: bool,
-    /// V also learns the viewpoint (not the style) of S's images with their values negated,
-    /// AutoAugment's "invert" (false: the paper's way). Not in the paper: where S leaves out a
-    /// mode of the collection whose light and dark parts are swapped (light hair on dark skin,
-    /// `docs/results.md`), V learns not to read the viewpoint from which part is the darker.
-    pub sv_negated: bool,
     /// S's paired lesson `L_sv,pair` starts at this step; before it, S learns from `L_adv` and
     /// `L_fc` alone (0: from the start, the paper's way). Not in the paper: on the full circle
     /// of cars' azimuths, the lesson from the start lets S and V settle on a code of their own
@@ -63,7 +58,6 @@ impl Default for TrainConfig {
             gradient_penalty_every: 1,
             sv_shift: 0.0,
             imc_style_only: false,
-            sv_negated: false,
             sv_pair_from: 0,
         }
     }

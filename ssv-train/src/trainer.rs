@@ -15,7 +15,6 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use ssv_core::checkpoint::{prefix, Checkpoint};
 use ssv_core::rotation::rotation_matrices_from_cos_sin;
-use ssv_core::viewpoint::viewpoint_loss;
 use ssv_core::{ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
 
 use crate::config::TrainConfig;
@@ -401,12 +400,6 @@ impl Trainer {
                 let sv = losses::l_sv(&out_sv, &synth.styles, &synth.targets)?;
                 totals.add("L_sv.style", &sv.style, w.style)?;
                 totals.add("L_sv.viewpoint", &sv.viewpoint, w.viewpoint)?;
-                if cfg.sv_negated {
-                    let negated = sampling::shift(&mut rng, &fake, cfg.sv_shift)?.neg()?;
-                    let out = self.v.forward(&negated)?;
-                    let viewpoint = viewpoint_loss(&out.heads, &synth.targets)?;
-                    totals.add("L_sv.negated", &viewpoint, w.viewpoint)?;
-                }
             }
         }
         if on.imc {

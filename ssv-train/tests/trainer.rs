@@ -201,29 +201,6 @@ fn shifting_changes_only_the_viewpoint_lessons() {
 }
 
 #[test]
-fn negated_lessons_add_a_viewpoint_term_and_change_nothing_else() {
-    let v_step = |negated: bool| {
-        let mut cfg = config();
-        cfg.sv_negated = negated;
-        let mut t = Trainer::new(ModelConfig::tiny(), cfg, 4, &CPU).unwrap();
-        let (real, mirrored) = batch(0, 4, t.model_config().v.resolution);
-        t.v_step(&real, &mirrored).unwrap()
-    };
-    let (plain_loss, plain) = v_step(false);
-    let (negated_loss, negated) = v_step(true);
-    // The V step's other terms come from the same draws.
-    for (name, value) in &plain {
-        assert_eq!(negated[name], *value, "{name}");
-    }
-    let extra: Vec<_> = negated.keys().filter(|k| !plain.contains_key(*k)).collect();
-    assert_eq!(extra, ["L_sv.negated"]);
-    let expected = plain_loss + config().weights.viewpoint * negated["L_sv.negated"];
-    assert!((negated_loss - expected).abs() < 1e-4 * (1.0 + expected.abs()));
-    // Unshifted (sv_shift 0), the same images but for the negation: V reads them differently.
-    assert_ne!(negated["L_sv.negated"], plain["L_sv.viewpoint"]);
-}
-
-#[test]
 fn a_late_paired_lesson_starts_at_its_step() {
     let has_pair = |l: &StepLosses| l.terms.contains_key("L_sv,pair.viewpoint");
     let mut late = config();
