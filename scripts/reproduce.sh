@@ -13,8 +13,8 @@
 # the text after the section is kept) and
 # docs/results/ (cars: docs/results-cars/: the SSV-Full run's sample grid, viewpoint sweeps and
 # loss curves). With the defaults (25 minutes per run, two runs at a time) about an hour on a
-# 2-core CPU (cars, whose third run trains alone: 50 minutes); the work folder keeps every run, its log and its evaluation for
-# inspection, and a rerun skips the steps already done.
+# 2-core CPU (cars, whose third run trains alone: 50 minutes); the work folder keeps every run,
+# its log and its evaluation for inspection, and a rerun skips the steps already done.
 set -euo pipefail
 
 minutes=25
@@ -107,7 +107,8 @@ echo "{$sampling, \"losses\": {\"imc\": false}}" > "$work/configs/no-imc.json"
 echo "{$sampling, \"losses\": {\"imc\": false, \"sym\": false}}" > "$work/configs/no-imc-sym.json"
 # Cars: SSV-Full again, with S's paired lesson from step 3,000 only. From the start it lets S and V
 # agree on a code of their own for the azimuth instead of a turn of the car
-# (docs/results-cars.md); started once S turns the car, it keeps the turn.
+# (docs/results-cars.md); started once S turns the car, it keeps the turn. A 25-minute run ends
+# near step 3,000, so the lesson needs the 45 minutes the report was measured with.
 echo "{$sampling, \"sv_pair_from\": 3000}" > "$work/configs/late-pair.json"
 
 # 2-4. Training runs with the same wall-time budget, two at a time with one core each (these
