@@ -326,3 +326,55 @@ fn a_style_only_imc_leaves_the_viewpoint_heads_alone() {
     assert_eq!(moved(false), (true, true, true));
     assert_eq!(moved(true), (true, false, false));
 }
+
+/// The tensors of a run checkpoint whose names start with `part`.
+fn tensors_of(t: &Trainer, part: &str) -> HashMap<String, Vec<f32>> {
+    t.checkpoint()
+        .unwrap()
+        .tensors
+        .into_iter()
+        .filter(|(k, _)| k.starts_with(part))
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect()
+}
+
+#[test]
+fn an_imc_that_trains_s_lowers_the_reconstruction_loss_and_leaves_v_alone() {
+    // S's own lessons off: whatever moves S in the S step comes from L_imc.
+    let trainer = |trains_s: bool| {
+        let mut cfg = config();
+        (cfg.losses.adv, cfg.losses.sv_pair, cfg.losses.fc) = (false, false, false);
+        cfg.imc_trains_s = trains_s;
+        Trainer::new(ModelConfig::tiny(), cfg, 2, &CPU).unwrap()
+    };
+    let (mut frozen, mut trained) = (trainer(false), trainer(true));
+    let (real, mirrored) = batch(0, 4, frozen.model_config().v.resolution);
+    let s_before = tensors_of(&frozen, "s.");
+    for t in [&mut frozen, &mut trained] {
+        t.step(&real, &mirrored).unwrap();
+    }
+    assert_eq!(
+        tensors_of(&frozen, "s."),
+        s_before,
+        "S moved without a lesson"
+    );
+    let s_after = tensors_of(&trained, "s.");
+    assert!(
+        s_after.iter().any(|(k, v)| s_before[k] != *v),
+        "S did not move"
+    );
+    // V's step is the paper's whichever network L_imc also trains.
+    let (v_frozen, v_trained) = (v_tensors(&frozen), v_tensors(&trained));
+    for (name, a) in &v_frozen {
+        let err = a
+            .iter()
+            .zip(&v_trained[name])
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(err < 1e-6, "{name} differs by {err}");
+    }
+    // The same V reconstructs the same batch better through the S that learned from it.
+    let imc = |t: &mut Trainer| t.step(&real, &mirrored).unwrap().terms["L_imc"];
+    let (before, after) = (imc(&mut frozen), imc(&mut trained));
+    assert!(after < before, "L_imc {before} -> {after}");
+}
