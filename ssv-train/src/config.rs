@@ -42,12 +42,6 @@ pub struct TrainConfig {
     /// for the azimuth instead of a turn of the car; started once S turns the car, it keeps
     /// the turn (`docs/results-cars.md`).
     pub sv_pair_from: u64,
-    /// S learns from `L_imc` too, with its weight: the V step's reconstruction of the real
-    /// batch also moves S (false: S frozen there, the paper's way). Not in the paper: a GAN
-    /// may leave out a kind of image the collection holds (heads with hair lighter than the
-    /// skin, cars seen from behind), and V learns only what S draws; redrawing every real
-    /// image makes S cover the collection (`docs/results.md`).
-    pub imc_trains_s: bool,
 }
 
 impl Default for TrainConfig {
@@ -65,7 +59,6 @@ impl Default for TrainConfig {
             sv_shift: 0.0,
             imc_style_only: false,
             sv_pair_from: 0,
-            imc_trains_s: false,
         }
     }
 }

@@ -152,9 +152,6 @@ pub struct Trainer {
     pub(crate) opt_v: Adam,
     pub(crate) opt_s: Adam,
     phi: Box<dyn Perceptual>,
-    /// S's gradients of the V step's `L_imc` ([`TrainConfig::imc_trains_s`]), applied with
-    /// the S step that follows.
-    s_grads_from_imc: Option<GradStore>,
 }
 
 impl Trainer {
@@ -215,7 +212,6 @@ impl Trainer {
             opt_v,
             opt_s,
             phi,
-            s_grads_from_imc: None,
         })
     }
 
@@ -412,11 +408,7 @@ impl Trainer {
                 (cos, sin) = (cos.detach(), sin.detach());
             }
             let rotations = rotation_matrices_from_cos_sin(&cos, &sin)?;
-            let s = match cfg.imc_trains_s {
-                true => &self.s,
-                false => &self.s_frozen,
-            };
-            let reconstructed = s.forward(&rotations, &out_real.style)?;
+            let reconstructed = self.s_frozen.forward(&rotations, &out_real.style)?;
             let imc = losses::l_imc(self.phi.as_ref(), real, &reconstructed)?;
             totals.add("L_imc", &imc, w.image_consistency)?;
         }
@@ -426,10 +418,7 @@ impl Trainer {
             totals.add("L_sym", &sym, w.v_flip)?;
         }
         let (loss, grads, mut terms) = totals.finish("loss_v")?;
-        if let Some(mut grads) = grads {
-            if on.imc && cfg.imc_trains_s {
-                self.s_grads_from_imc = Some(take_grads(&mut grads, &self.s_vars));
-            }
+        if let Some(grads) = grads {
             self.opt_v.step(&grads)?;
         }
         if let (Some(wass), Some(drift)) =
@@ -482,13 +471,6 @@ impl Trainer {
             totals.add("L_fc", &fc, w.s_flip)?;
         }
         let (loss, grads, terms) = totals.finish("loss_s")?;
-        let grads = match (grads, self.s_grads_from_imc.take()) {
-            (Some(mut grads), Some(imc)) => {
-                grads.extend(imc)?;
-                Some(grads)
-            }
-            (grads, imc) => grads.or(imc),
-        };
         if let Some(grads) = grads {
             self.opt_s.step(&grads)?;
             self.update_ema()?;
@@ -550,17 +532,6 @@ pub(crate) fn detached_tensors(vars: &VarMap) -> HashMap<String, Tensor> {
 
 /// A `VarBuilder` over detached views of `vars` (names unchanged): a network built on it reads
 /// the current weights but records no gradient for them.
-/// Moves the gradients of `vars` out of `grads` into a store of their own.
-fn take_grads(grads: &mut GradStore, vars: &VarMap) -> GradStore {
-    let mut taken = GradStore::default();
-    for var in vars.all_vars() {
-        if let Some(grad) = grads.remove(var.as_tensor()) {
-            taken.insert(var.as_tensor(), grad);
-        }
-    }
-    taken
-}
-
 fn frozen_view(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
     let tensors = detached_tensors(vars);
     VarBuilder::from_tensors(tensors, DType::F32, device)
