@@ -10,7 +10,8 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::builder::PossibleValuesParser;
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
@@ -52,8 +53,8 @@ enum Command {
         /// Image folder (searched recursively: jpg, png, webp, bmp)
         #[arg(long)]
         data: PathBuf,
-        #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
-        preset: String,
+        #[command(flatten)]
+        net: NetArgs,
         /// Run folder: checkpoints, metrics, pictures
         #[arg(long)]
         out: PathBuf,
@@ -84,8 +85,6 @@ enum Command {
         /// Start from this checkpoint's weights (fresh optimisers, step 0)
         #[arg(long, conflicts_with = "resume")]
         init: Option<PathBuf>,
-        #[arg(long, value_enum, default_value = "cpu")]
-        device: DeviceKind,
         /// Training config JSON (any subset of the fields of `config.json`'s "train")
         #[arg(long)]
         config: Option<PathBuf>,
@@ -95,8 +94,8 @@ enum Command {
         /// Labeled folder: DIR/labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) and images
         #[arg(long)]
         labeled: PathBuf,
-        #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
-        preset: String,
+        #[command(flatten)]
+        net: NetArgs,
         /// Run folder: v-latest.safetensors and metrics.jsonl
         #[arg(long)]
         out: PathBuf,
@@ -110,8 +109,6 @@ enum Command {
         lr: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        #[arg(long, value_enum, default_value = "cpu")]
-        device: DeviceKind,
     },
     /// List the presets with their resolution, style size and GMACs per image
     Presets {
@@ -120,15 +117,13 @@ enum Command {
     },
     /// Time a full SSV iteration and its parts on random data
     Bench {
-        #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
-        preset: String,
+        #[command(flatten)]
+        net: NetArgs,
         #[arg(long, default_value_t = 8)]
         batch_size: usize,
         /// Timed repeats of each part (after one warm-up)
         #[arg(long, default_value_t = 5)]
         repeats: usize,
-        #[arg(long, value_enum, default_value = "cpu")]
-        device: DeviceKind,
         #[arg(long)]
         json: bool,
     },
@@ -166,7 +161,7 @@ enum Command {
         /// V to take features from (else a fresh one: --preset and --init-seed)
         #[arg(long, value_name = "V.safetensors", required_unless_present = "preset")]
         model: Option<PathBuf>,
-        #[arg(long, conflicts_with = "model", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
+        #[arg(long, conflicts_with = "model", value_parser = PossibleValuesParser::new(PRESETS))]
         preset: Option<String>,
         /// Seed of the fresh V's weights (as `train --seed` draws them)
         #[arg(long, default_value_t = 0, requires = "preset")]
@@ -195,8 +190,8 @@ enum Command {
         /// A new folder
         #[arg(long)]
         out: PathBuf,
-        #[arg(long, value_enum, default_value = "cpu")]
-        device: DeviceKind,
+        #[command(flatten)]
+        device: DeviceArg,
     },
     /// Render a labeled synthetic collection: DIR/images/*.png and DIR/labels.csv
     Synth {
@@ -220,12 +215,43 @@ enum Command {
     },
 }
 
-fn device(kind: DeviceKind) -> Result<Device> {
-    match kind {
-        DeviceKind::Cpu => Ok(Device::Cpu),
-        DeviceKind::Cuda => Device::new_cuda(0).context(
-            "--device cuda: no CUDA device (ssv-train must be built with --features cuda)",
-        ),
+/// Where the networks run.
+#[derive(Args)]
+struct DeviceArg {
+    /// cuda needs a build with `--features cuda`
+    #[arg(
+        long = "device",
+        value_name = "DEVICE",
+        value_enum,
+        default_value = "cpu"
+    )]
+    kind: DeviceKind,
+}
+
+impl DeviceArg {
+    fn open(&self) -> Result<Device> {
+        match self.kind {
+            DeviceKind::Cpu => Ok(Device::Cpu),
+            DeviceKind::Cuda => Device::new_cuda(0).context(
+                "--device cuda: no CUDA device (ssv-train must be built with --features cuda)",
+            ),
+        }
+    }
+}
+
+/// A preset's networks and where they run.
+#[derive(Args)]
+struct NetArgs {
+    /// Network sizes (`ssv-train presets` lists them)
+    #[arg(long, default_value = "small", value_parser = PossibleValuesParser::new(PRESETS))]
+    preset: String,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+impl NetArgs {
+    fn model(&self) -> Result<ModelConfig> {
+        preset(&self.preset)
     }
 }
 
@@ -355,17 +381,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Presets { json } => presets(json),
         Command::Supervise {
             labeled,
-            preset: name,
+            net,
             out,
             steps,
             minutes,
             batch_size,
             lr,
             seed,
-            device: kind,
         } => supervise(
             &labeled,
-            &preset(&name)?,
+            &net.model()?,
             &out,
             SupervisedConfig {
                 batch_size,
@@ -376,16 +401,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     ..SupervisedConfig::default().adam
                 },
             },
-            &device(kind)?,
+            &net.device.open()?,
         ),
         Command::Sample {
             model,
             n,
             seed,
             out,
-            device: kind,
+            device,
         } => {
-            let report = ssv_train::samples::write_samples(&model, n, seed, &out, &device(kind)?)?;
+            let report = ssv_train::samples::write_samples(&model, n, seed, &out, &device.open()?)?;
             eprintln!(
                 "wrote {} images of S at step {} and {}",
                 report.images,
@@ -422,14 +447,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {
-            preset: name,
+            net,
             batch_size,
             repeats,
-            device: kind,
             json,
         } => {
             let report =
-                ssv_train::bench::bench(preset(&name)?, batch_size, repeats, &device(kind)?)?;
+                ssv_train::bench::bench(net.model()?, batch_size, repeats, &net.device.open()?)?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
@@ -463,7 +487,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Train {
             data,
-            preset: name,
+            net,
             out,
             steps,
             minutes,
@@ -475,7 +499,6 @@ fn run(cli: Cli) -> Result<ExitCode> {
             visuals_every,
             resume,
             init,
-            device: kind,
             config,
         } => {
             let file_config =
@@ -512,7 +535,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let options = TrainOptions {
                 data,
                 out,
-                model: preset(&name)?,
+                model: net.model()?,
                 config: train_config,
                 steps,
                 minutes,
@@ -529,7 +552,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 },
                 progress: std::io::stderr().is_terminal(),
             };
-            let summary = session::train(&options, &device(kind)?, &stop)?;
+            let summary = session::train(&options, &net.device.open()?, &stop)?;
             let ckpt = summary
                 .checkpoint
                 .as_ref()
