@@ -68,7 +68,7 @@ fn copy_into(from: &VarMap, to: &VarMap) {
     }
 }
 
-/// One network in both dtypes, with the same weights, and a scalar loss of its outputs.
+/// One network in both dtypes, with the same weights.
 struct Pair<N> {
     vars64: VarMap,
     net64: N,
@@ -161,7 +161,7 @@ fn weighted_sum(outputs: &[&Tensor], seed: u64) -> Tensor {
 }
 
 #[test]
-fn viewpoint_net_gradients_at_mini_16_match_f64_and_finite_differences() {
+fn viewpoint_net_f32_gradients_at_mini_16_match_f64() {
     let cfg = ModelConfig::mini_16();
     let pair = Pair::new(|vb| ViewpointNet::new(&cfg.v, vb).unwrap());
     let r = cfg.v.resolution;
@@ -179,7 +179,7 @@ fn viewpoint_net_gradients_at_mini_16_match_f64_and_finite_differences() {
 }
 
 #[test]
-fn synthesis_net_gradients_at_mini_16_match_f64_and_finite_differences() {
+fn synthesis_net_f32_gradients_at_mini_16_match_f64() {
     let cfg = ModelConfig::mini_16();
     let s_cfg = cfg.s.clone().unwrap();
     let pair = Pair::new(|vb| SynthesisNet::new(&s_cfg, vb).unwrap());
