@@ -8,6 +8,8 @@ use candle_nn::{VarBuilder, VarMap};
 use ssv_core::checkpoint::{prefix, Checkpoint, CheckpointError, Origin};
 use ssv_core::{ModelConfig, SynthesisNet, ViewpointNet};
 
+mod common;
+
 fn random_checkpoint(cfg: &ModelConfig, with_s: bool) -> Checkpoint {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
@@ -25,21 +27,8 @@ fn random_checkpoint(cfg: &ModelConfig, with_s: bool) -> Checkpoint {
     Checkpoint::new(cfg.clone(), tensors)
 }
 
-/// Deterministic pseudo-random values in [-1, 1) (candle's CPU RNG cannot be seeded).
 fn uniform(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    let data: Vec<f32> = (0..n)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+    common::uniform(shape, seed, DType::F32)
 }
 
 fn images(b: usize, r: usize, seed: u64) -> Tensor {

@@ -14,25 +14,12 @@ use candle_nn::{VarBuilder, VarMap};
 use ssv_core::rotation::rotation_matrices;
 use ssv_core::{ModelConfig, SynthesisNet, ViewpointNet};
 
+mod common;
+
 const CPU: Device = Device::Cpu;
 
-/// Deterministic pseudo-random f64 values in [-1, 1) (candle's CPU RNG cannot be seeded).
-fn uniform(n: usize, seed: u64) -> Vec<f64> {
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    (0..n)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        })
-        .collect()
-}
-
 fn tensor(shape: &[usize], seed: u64) -> Tensor {
-    Tensor::from_vec(uniform(shape.iter().product(), seed), shape, &CPU).unwrap()
+    common::uniform(shape, seed, DType::F64)
 }
 
 /// Every variable of `vars` redrawn in name order: weights (and S's constant) with unit
