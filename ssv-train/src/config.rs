@@ -9,6 +9,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
+    /// The named recipe these values started from, before any `--config` overrides
+    /// (informational: the values below are what the run uses).
+    pub recipe: Recipe,
     /// Real images per V step; the S step renders about as many (see [`Trainer`](crate::Trainer)).
     pub batch_size: usize,
     pub adam: AdamConfig,
@@ -21,9 +24,10 @@ pub struct TrainConfig {
     /// Where synthetic viewpoints are drawn from, in radians.
     pub sampling: ViewpointRange,
     pub perceptual: PerceptualConfig,
-    /// Lazy regularisation (Karras et al., StyleGAN2, 2020): the gradient penalty on every
-    /// k-th V step only, weighted k times, so that its average pull is unchanged. 1, the
-    /// paper's way, computes it every step; the penalty is about a third of a CPU iteration.
+    /// Lazy regularisation (Karras et al., StyleGAN2, 2020): the critic's penalty (WGAN-GP or
+    /// R1, see [`AdversarialConfig`]) on every k-th V step only, weighted k times, so that its
+    /// average pull is unchanged. 1, the paper's way, computes it every step; the penalty is
+    /// about a third of a CPU iteration.
     pub gradient_penalty_every: u64,
     /// Moves the synthetic images V learns viewpoints from in `L_sv` by up to this fraction of
     /// their width ([`crate::sampling::shift`]; 0: off, the paper's way). Not in the paper: it
@@ -42,11 +46,15 @@ pub struct TrainConfig {
     /// for the azimuth instead of a turn of the car; started once S turns the car, it keeps
     /// the turn (`docs/results-cars.md`).
     pub sv_pair_from: u64,
+    /// The game between S and V's critic (`L_dis`, `L_adv`), and the augmentation of the
+    /// images the critic scores.
+    pub adversarial: AdversarialConfig,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
+            recipe: Recipe::Released,
             batch_size: 8,
             adam: AdamConfig::default(),
             mapping_lr_scale: 0.01,
@@ -59,11 +67,26 @@ impl Default for TrainConfig {
             sv_shift: 0.0,
             imc_style_only: false,
             sv_pair_from: 0,
+            adversarial: AdversarialConfig::default(),
         }
     }
 }
 
 impl TrainConfig {
+    /// `self` with the members of the JSON object `overrides` (any subset of the fields)
+    /// replacing its own; nested objects merge member by member, except a perceptual network
+    /// (tagged by `kind`), which is replaced whole.
+    pub fn with_overrides(&self, overrides: &str) -> Result<Self, String> {
+        let overrides: serde_json::Value =
+            serde_json::from_str(overrides).map_err(|e| e.to_string())?;
+        if !overrides.is_object() {
+            return Err("a training config must be a JSON object".into());
+        }
+        let mut merged = serde_json::to_value(self).map_err(|e| e.to_string())?;
+        merge(&mut merged, overrides);
+        serde_json::from_value(merged).map_err(|e| e.to_string())
+    }
+
     /// Checks the values that would otherwise fail deep inside a step.
     pub fn validate(&self) -> Result<(), String> {
         if self.batch_size < 2 {
@@ -76,6 +99,7 @@ impl TrainConfig {
                 self.sv_shift
             ));
         }
+        self.adversarial.validate()?;
         if self.gradient_penalty_every == 0 {
             return Err("gradient_penalty_every must be >= 1".into());
         }
@@ -99,6 +123,207 @@ impl TrainConfig {
             if !(lo <= hi && lo.is_finite() && hi.is_finite()) {
                 return Err(format!("sampling.{name}: bad range [{lo}, {hi}]"));
             }
+        }
+        Ok(())
+    }
+}
+
+/// `base` with `overrides`' members, recursively (see [`TrainConfig::with_overrides`]).
+fn merge(base: &mut serde_json::Value, overrides: serde_json::Value) {
+    use serde_json::Value;
+    match (base, overrides) {
+        (Value::Object(base), Value::Object(overrides)) => {
+            for (key, value) in overrides {
+                match base.get_mut(&key) {
+                    Some(slot) if value.get("kind").is_none() => merge(slot, value),
+                    _ => {
+                        base.insert(key, value);
+                    }
+                }
+            }
+        }
+        (slot, value) => *slot = value,
+    }
+}
+
+/// Named starting points of a training config (`ssv-train train --recipe NAME`); `--config`
+/// overrides any of their values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Recipe {
+    /// The best measured for faces on a CPU budget (`docs/results.md`): the released settings
+    /// with the lazy penalty, StyleGAN2's learning rate and crop jitter on V's synthetic lessons.
+    #[default]
+    Faces,
+    /// The authors' released face settings, as the paper trained.
+    Released,
+    /// Faces' settings for a category seen from every side: full-circle azimuth, a camera
+    /// above the object, little tilt, and S's paired lesson from step 3,000
+    /// (`docs/results-cars.md`).
+    Cars,
+}
+
+impl Recipe {
+    pub const ALL: [Recipe; 3] = [Recipe::Faces, Recipe::Released, Recipe::Cars];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Recipe::Faces => "faces",
+            Recipe::Released => "released",
+            Recipe::Cars => "cars",
+        }
+    }
+
+    /// The recipe's every value.
+    pub fn config(self) -> TrainConfig {
+        let released = TrainConfig::default();
+        // StyleGAN2's lazy regularisation and learning rate, and crop jitter for L_sv
+        // (docs/results.md measures each).
+        let faces = TrainConfig {
+            recipe: Recipe::Faces,
+            gradient_penalty_every: 4,
+            adam: AdamConfig {
+                lr: 2e-3,
+                ..AdamConfig::default()
+            },
+            sv_shift: 0.08,
+            ..released.clone()
+        };
+        match self {
+            Recipe::Released => released,
+            Recipe::Faces => faces,
+            Recipe::Cars => TrainConfig {
+                recipe: Recipe::Cars,
+                sampling: ViewpointRange {
+                    azimuth: [-std::f64::consts::PI, std::f64::consts::PI],
+                    // Negative elevation is a camera above the object (y down).
+                    elevation: [-0.611, 0.087],
+                    tilt: [-0.175, 0.175],
+                },
+                sv_pair_from: 3000,
+                ..faces
+            },
+        }
+    }
+}
+
+impl std::str::FromStr for Recipe {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Recipe::ALL
+            .into_iter()
+            .find(|r| r.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Recipe::ALL.iter().map(|r| r.name()).collect();
+                format!("unknown recipe {s:?}; one of {}", names.join(", "))
+            })
+    }
+}
+
+/// Which losses S and V's critic play, and how the critic's images are augmented.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdversarialConfig {
+    pub loss: AdversarialLoss,
+    /// R1's weight gamma (`AdversarialLoss::LogisticR1`): the penalty `gamma / 2 *
+    /// E ||grad_x c(x)||^2` on real images.
+    pub r1_gamma: f64,
+    pub augment: AugmentConfig,
+}
+
+impl Default for AdversarialConfig {
+    fn default() -> Self {
+        Self {
+            loss: AdversarialLoss::WganGp,
+            r1_gamma: 0.026,
+            augment: AugmentConfig::default(),
+        }
+    }
+}
+
+impl AdversarialConfig {
+    fn validate(&self) -> Result<(), String> {
+        if !(self.r1_gamma >= 0.0 && self.r1_gamma.is_finite()) {
+            return Err(format!(
+                "adversarial.r1_gamma must be >= 0, got {}",
+                self.r1_gamma
+            ));
+        }
+        self.augment.validate()
+    }
+}
+
+/// The adversarial losses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdversarialLoss {
+    /// The released code's: Wasserstein critic with the gradient penalty on interpolates
+    /// (weight `weights.gradient_penalty`) and the drift term (`weights.drift`).
+    WganGp,
+    /// The non-saturating logistic loss (Goodfellow et al. 2014) for critic and S, with the R1
+    /// penalty on real images only (Mescheder et al. 2018), as in StyleGAN2.
+    LogisticR1,
+}
+
+/// Differentiable augmentation (Zhao et al., DiffAugment, 2020) of every image V's critic
+/// scores, real and synthetic, in both steps; S's gradients flow through it. Only transforms
+/// that keep the viewpoint: no flips, rotations or scalings. Each transform is applied to each
+/// image with probability `p` (ADA's way, Karras et al. 2020; DiffAugment's is 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Random brightness, saturation and contrast.
+    pub color: bool,
+    /// Moves each image by up to this fraction of its width each way, zero-padded (0: off;
+    /// DiffAugment's: 0.125).
+    pub translation: f64,
+    /// Blanks a square of this fraction of the width at a random place (0: off;
+    /// DiffAugment's: 0.5).
+    pub cutout: f64,
+    pub p: f64,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self {
+            color: false,
+            translation: 0.0,
+            cutout: 0.0,
+            p: 1.0,
+        }
+    }
+}
+
+impl AugmentConfig {
+    /// DiffAugment's published policy: colour, translation by 1/8, cutout of 1/2.
+    pub fn diffaugment() -> Self {
+        Self {
+            color: true,
+            translation: 0.125,
+            cutout: 0.5,
+            p: 1.0,
+        }
+    }
+
+    /// Whether any transform is on.
+    pub fn enabled(&self) -> bool {
+        self.p > 0.0 && (self.color || self.translation > 0.0 || self.cutout > 0.0)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        for (name, x) in [("translation", self.translation), ("cutout", self.cutout)] {
+            if !(0.0..=1.0).contains(&x) {
+                return Err(format!(
+                    "adversarial.augment.{name} must lie in [0, 1], got {x}"
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.p) {
+            return Err(format!(
+                "adversarial.augment.p must lie in [0, 1], got {}",
+                self.p
+            ));
         }
         Ok(())
     }
@@ -273,6 +498,49 @@ mod tests {
         let round: TrainConfig =
             serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
         assert_eq!(round, cfg);
+    }
+
+    #[test]
+    fn overrides_replace_only_the_members_they_name() {
+        let base = Recipe::Faces.config();
+        let cfg = base
+            .with_overrides(r#"{"adam": {"beta2": 0.9}, "adversarial": {"loss": "logistic_r1"}}"#)
+            .unwrap();
+        assert_eq!(cfg.adam.beta2, 0.9);
+        assert_eq!(
+            cfg.adam.lr, 2e-3,
+            "the recipe's lr survives a sibling override"
+        );
+        assert_eq!(cfg.adversarial.loss, AdversarialLoss::LogisticR1);
+        assert_eq!(cfg.adversarial.r1_gamma, base.adversarial.r1_gamma);
+        assert_eq!(cfg.recipe, Recipe::Faces);
+        let torch = cfg
+            .with_overrides(r#"{"perceptual": {"kind": "torchvision", "path": "vgg.safetensors"}}"#)
+            .unwrap();
+        assert!(matches!(
+            torch.perceptual,
+            PerceptualConfig::Torchvision { .. }
+        ));
+        assert!(base
+            .with_overrides(r#"{"batch": 4}"#)
+            .unwrap_err()
+            .contains("batch"));
+        assert!(base.with_overrides("[1]").is_err());
+    }
+
+    #[test]
+    fn recipes_by_name_and_their_departures_from_the_released_settings() {
+        for r in Recipe::ALL {
+            assert_eq!(r.name().parse::<Recipe>().unwrap(), r);
+            assert_eq!(r.config().recipe, r);
+            assert!(r.config().validate().is_ok());
+        }
+        assert!("nope".parse::<Recipe>().unwrap_err().contains("faces"));
+        assert_eq!(Recipe::Released.config(), TrainConfig::default());
+        let cars = Recipe::Cars.config();
+        assert_eq!(cars.sampling.azimuth[1], std::f64::consts::PI);
+        assert_eq!(cars.sv_pair_from, 3000);
+        assert_eq!(cars.adam, Recipe::Faces.config().adam);
     }
 
     #[test]

@@ -181,7 +181,7 @@ impl ImageFolder {
     /// A file that fails is warned about once, counted and remembered, so later batches skip it
     /// without trying again. The replacement depends only on which files are bad, so it is the
     /// same in every run.
-    fn load_or_next(&self, index: usize) -> Result<RgbImage, DataError> {
+    pub(crate) fn load_or_next(&self, index: usize) -> Result<RgbImage, DataError> {
         let n = self.paths.len();
         for offset in 0..n {
             let i = (index + offset) % n;

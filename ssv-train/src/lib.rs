@@ -9,6 +9,7 @@
 //! [`eval`] scores calibrated predictions with the paper's [`metrics`], and [`baseline`] is the
 //! frozen-feature regressor of the Table 1 comparison.
 
+pub mod augment;
 pub mod baseline;
 pub mod bench;
 pub mod calibrate;
@@ -16,6 +17,7 @@ pub mod config;
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod kid;
 pub mod labeled;
 pub mod losses;
 pub mod metrics;

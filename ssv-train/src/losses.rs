@@ -1,7 +1,8 @@
 //! The SSV losses, one function per term, named as in the paper (Sec. 3-4, SPEC section 5).
 //!
-//! V step: [`l_dis`] (WGAN with drift and gradient penalty), [`l_sv`], [`l_imc`], [`l_sym`].
-//! S step: [`l_adv`], [`l_sv_pair`], [`l_fc`]. Each returns an unweighted scalar (or a pair of
+//! V step: [`l_dis`] (WGAN with drift and gradient penalty) or [`l_dis_logistic`] with
+//! [`r1_penalty`], [`l_sv`], [`l_imc`], [`l_sym`]. S step: [`l_adv`] or [`l_adv_logistic`],
+//! [`l_sv_pair`], [`l_fc`]. Each returns an unweighted scalar (or a pair of
 //! scalars for the style and viewpoint parts); the weights of [`crate::config::LossWeights`]
 //! are applied by the trainer so that every term can be logged on its own scale.
 
@@ -71,11 +72,42 @@ pub fn gradient_penalty(
     let b = real.dim(0)?;
     let eps = eps.reshape((b, 1, 1, 1))?.to_dtype(real.dtype())?;
     let x_hat = (fake.detach() + real.detach().sub(&fake.detach())?.broadcast_mul(&eps)?)?;
-    let x_hat = Var::from_tensor(&x_hat)?;
-    let score = v.forward(x_hat.as_tensor())?.score;
-    let grad = differentiable_input_gradient(&score.sum_all()?, x_hat.as_tensor())?;
-    let norm = (grad.sqr()?.flatten_from(1)?.sum(1)? + NORM_EPS)?.sqrt()?;
+    let norm = (critic_input_gradient_sq_norms(v, &x_hat)? + NORM_EPS)?.sqrt()?;
     (norm - 1.0)?.sqr()?.mean_all()
+}
+
+/// R1 (Mescheder et al. 2018): `mean ||grad_x c(x)||^2` over real images `x`, the penalty of
+/// StyleGAN2's logistic game (weighted `gamma / 2` by the trainer). Like
+/// [`gradient_penalty`], its weight gradient is a double backward through
+/// [`differentiable_input_gradient`].
+pub fn r1_penalty(v: &ViewpointNet, real: &Tensor) -> Result<Tensor> {
+    critic_input_gradient_sq_norms(v, &real.detach())?.mean_all()
+}
+
+/// (B,) `||grad_x c(x)||^2` per image, differentiable with respect to V's weights.
+fn critic_input_gradient_sq_norms(v: &ViewpointNet, x: &Tensor) -> Result<Tensor> {
+    let x = Var::from_tensor(x)?;
+    let score = v.forward(x.as_tensor())?.score;
+    let grad = differentiable_input_gradient(&score.sum_all()?, x.as_tensor())?;
+    grad.sqr()?.flatten_from(1)?.sum(1)
+}
+
+/// `softplus(x) = ln(1 + e^x)`, written `max(x, 0) + ln(1 + e^-|x|)` so that it neither
+/// overflows for large `x` nor loses its value for very negative `x`.
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + x.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?
+}
+
+/// The logistic critic loss, `mean softplus(-c_real) + mean softplus(c_fake)`: the negative
+/// log-likelihood of telling real (c > 0) from synthetic (c < 0) with `sigmoid(c)`.
+pub fn l_dis_logistic(c_real: &Tensor, c_fake: &Tensor) -> Result<Tensor> {
+    softplus(&c_real.neg()?)?.mean_all()? + softplus(c_fake)?.mean_all()?
+}
+
+/// S's non-saturating logistic loss, `mean softplus(-c(S(v, z)))`: its gradient stays large
+/// where the critic confidently rejects S's images, unlike the minimax `-softplus(c)`.
+pub fn l_adv_logistic(c_fake: &Tensor) -> Result<Tensor> {
+    softplus(&c_fake.neg()?)?.mean_all()
 }
 
 /// The gradient of `loss` with respect to `input`, keeping its own graph so that it can be

@@ -17,11 +17,10 @@ use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
 use ssv_infer::error::error_chain;
 use ssv_train::calibrate::{self, CalibrateOptions, Method};
-use ssv_train::config::AdamConfig;
+use ssv_train::config::{AdamConfig, Recipe};
 use ssv_train::labeled::{LabeledFolder, Skipped};
 use ssv_train::session::{self, Overrides, TrainOptions};
 use ssv_train::supervised::{self, Budget, LabeledImages, SupervisedConfig};
-use ssv_train::TrainConfig;
 
 // Training allocates and frees large tensors at a high rate: with memory going back to the OS
 // on free, zeroing fresh pages took about half the CPU time of a `small` step. See
@@ -85,7 +84,12 @@ enum Command {
         /// Start from this checkpoint's weights (fresh optimisers, step 0)
         #[arg(long, conflicts_with = "resume")]
         init: Option<PathBuf>,
-        /// Training config JSON (any subset of the fields of `config.json`'s "train")
+        /// The named settings to start from: faces (the best measured, the default), released
+        /// (the authors' code) or cars (full-circle azimuth); a resumed run keeps its own
+        #[arg(long)]
+        recipe: Option<Recipe>,
+        /// Training config JSON (any subset of the fields of `config.json`'s "train"),
+        /// overriding the recipe's values
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -190,6 +194,41 @@ enum Command {
         /// A new folder
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
+    /// Kernel inception distance (KID) between the images a run's moving-average S draws (or a
+    /// second folder) and a real folder: realism and coverage in one number (0: alike)
+    Kid {
+        /// A run checkpoint (ckpt-STEP.safetensors of a training run)
+        #[arg(
+            long,
+            value_name = "CKPT.safetensors",
+            required_unless_present = "against"
+        )]
+        model: Option<PathBuf>,
+        /// Compare this image folder with --real instead of a run's S
+        #[arg(long, conflicts_with = "model")]
+        against: Option<PathBuf>,
+        /// The real images (a folder, searched recursively)
+        #[arg(long)]
+        real: PathBuf,
+        /// Images of each side (fewer when a folder holds fewer)
+        #[arg(long, default_value_t = 2000)]
+        n: usize,
+        /// Resolution the images are compared at with --against (with --model: S's own)
+        #[arg(long, default_value_t = 32)]
+        resolution: u32,
+        /// Random subsets the estimate is averaged over
+        #[arg(long, default_value_t = 100)]
+        subsets: usize,
+        #[arg(long, default_value_t = 1000)]
+        subset_size: usize,
+        /// Seeds S's viewpoints and styles, and the choice of images and subsets
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
         #[command(flatten)]
         device: DeviceArg,
     },
@@ -419,6 +458,65 @@ fn run(cli: Cli) -> Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
+        Command::Kid {
+            model,
+            against,
+            real,
+            n,
+            resolution,
+            subsets,
+            subset_size,
+            seed,
+            json,
+            device,
+        } => {
+            use ssv_train::kid;
+            if n < 2 {
+                bail!("--n must be at least 2");
+            }
+            let device = device.open()?;
+            let features = kid::KidFeatures::new(&device)?;
+            let (other, resolution) = match (&model, &against) {
+                (Some(model), _) => kid::synthesis_features(&features, model, n, seed, &device)?,
+                (None, Some(dir)) => (
+                    kid::folder_features(&features, dir, resolution, n, seed, &device)?,
+                    resolution,
+                ),
+                (None, None) => bail!("give --model CKPT or --against DIR"),
+            };
+            let real_features = kid::folder_features(
+                &features,
+                &real,
+                resolution,
+                n,
+                seed.wrapping_add(1),
+                &device,
+            )?;
+            let estimate = kid::kid(&real_features, &other, subsets, subset_size, seed)?;
+            let (n_real, n_other) = (real_features.dim(0)?, other.dim(0)?);
+            if json {
+                let value = serde_json::json!({
+                    "kid": estimate.kid,
+                    "kid_sd": estimate.kid_sd,
+                    "subsets": estimate.subsets,
+                    "subset_size": estimate.subset_size,
+                    "n_real": n_real,
+                    "n_other": n_other,
+                    "resolution": resolution,
+                    "features": features.describe(),
+                });
+                println!("{value}");
+            } else {
+                println!(
+                    "KID x 1000: {:.3} (sd over {} subsets of {}: {:.3}); {n_real} real, {n_other} other images at {resolution} px",
+                    estimate.kid * 1000.0,
+                    estimate.subsets,
+                    estimate.subset_size,
+                    estimate.kid_sd * 1000.0,
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Synth {
             category,
             n,
@@ -499,20 +597,24 @@ fn run(cli: Cli) -> Result<ExitCode> {
             visuals_every,
             resume,
             init,
+            recipe,
             config,
         } => {
-            let file_config =
-                match &config {
-                    Some(path) => {
-                        let text = std::fs::read_to_string(path)
-                            .with_context(|| format!("{}", path.display()))?;
-                        Some(serde_json::from_str::<TrainConfig>(&text).with_context(|| {
-                            format!("{}: not a training config", path.display())
-                        })?)
-                    }
-                    None => None,
-                };
-            let mut train_config = file_config.clone().unwrap_or_default();
+            let base = recipe.unwrap_or_default().config();
+            // An explicit recipe or config file is an override a resumed run applies; without
+            // either, a resumed run keeps the config it saved.
+            let file_config = match (&config, recipe) {
+                (Some(path), _) => {
+                    let text = std::fs::read_to_string(path)
+                        .with_context(|| format!("{}", path.display()))?;
+                    Some(base.with_overrides(&text).map_err(|e| {
+                        anyhow::anyhow!("{}: not a training config: {e}", path.display())
+                    })?)
+                }
+                (None, Some(_)) => Some(base.clone()),
+                (None, None) => None,
+            };
+            let mut train_config = file_config.clone().unwrap_or(base);
             if let Some(b) = batch_size {
                 train_config.batch_size = b;
             }

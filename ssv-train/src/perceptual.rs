@@ -90,18 +90,32 @@ impl RandomConv {
     }
 }
 
-impl Perceptual for RandomConv {
-    fn features(&self, images: &Tensor) -> Result<Tensor> {
+impl RandomConv {
+    /// Each stage's output (B, C_k, H_k, W_k), before the stage's downsampling.
+    pub fn stages(&self, images: &Tensor) -> Result<Vec<Tensor>> {
         let mut xs = images.clone();
         let mut stages = Vec::with_capacity(self.weights.len());
         for w in &self.weights {
             xs = leaky_relu(&conv2d(&xs, w, 1)?)?;
-            let flat = xs.flatten_from(1)?;
-            stages.push((flat.clone() / (flat.dim(1)? as f64).sqrt())?);
+            stages.push(xs.clone());
             if xs.dim(2)? > 1 {
                 xs = bilinear::downsample2x(&xs)?;
             }
         }
+        Ok(stages)
+    }
+}
+
+impl Perceptual for RandomConv {
+    fn features(&self, images: &Tensor) -> Result<Tensor> {
+        let stages = self
+            .stages(images)?
+            .iter()
+            .map(|xs| {
+                let flat = xs.flatten_from(1)?;
+                flat.clone() / (flat.dim(1)? as f64).sqrt()
+            })
+            .collect::<Result<Vec<_>>>()?;
         Tensor::cat(&stages, 1)
     }
 

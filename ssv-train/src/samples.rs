@@ -36,6 +36,26 @@ pub struct SamplesReport {
     pub labels: PathBuf,
 }
 
+/// The trainer of the run checkpoint `model` (a `ckpt-STEP.safetensors`), with the training
+/// config it holds; a checkpoint without one (V alone, say) is an error naming the file.
+pub fn load_run(model: &Path, device: &Device) -> Result<Trainer> {
+    let checkpoint = Checkpoint::load(model, device)?;
+    let not_a_run = |reason: String| TrainError::Run {
+        path: model.into(),
+        reason,
+    };
+    let config = saved_config(&checkpoint)
+        .map_err(|e| not_a_run(e.to_string()))?
+        .ok_or_else(|| {
+            not_a_run(
+                "not a run checkpoint (no training config in its metadata); \
+                 S's images need the ckpt-STEP.safetensors of a training run"
+                    .into(),
+            )
+        })?;
+    Trainer::resume(&checkpoint, config, device)
+}
+
 /// Renders `n` images of the moving-average S of the run checkpoint `model`, at viewpoints and
 /// styles drawn from a stream seeded by `seed` within the run's sampling ranges, into `out`.
 /// `labels.csv` is written last (atomically), so a folder without it is unfinished.
@@ -61,21 +81,7 @@ pub fn write_samples(
             reason: format!("already holds {LABELS_FILE}; give a new folder"),
         });
     }
-    let checkpoint = Checkpoint::load(model, device)?;
-    let not_a_run = |reason: String| TrainError::Run {
-        path: model.into(),
-        reason,
-    };
-    let config = saved_config(&checkpoint)
-        .map_err(|e| not_a_run(e.to_string()))?
-        .ok_or_else(|| {
-            not_a_run(
-                "not a run checkpoint (no training config in its metadata); \
-                 S's samples need the ckpt-STEP.safetensors of a training run"
-                    .into(),
-            )
-        })?;
-    let trainer = Trainer::resume(&checkpoint, config, device)?;
+    let trainer = load_run(model, device)?;
     std::fs::create_dir_all(&images).map_err(io(&images))?;
 
     let s = trainer.synthesis_ema();

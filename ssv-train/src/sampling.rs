@@ -28,6 +28,18 @@ pub fn rng(seed: u64, step: u64, purpose: Purpose) -> ChaCha8Rng {
     rng
 }
 
+/// The generator of the augmentations of one purpose at one step: a stream apart from
+/// [`rng`]'s, so that switching augmentation on or off leaves every other draw of the step
+/// unchanged.
+pub fn augment_rng(seed: u64, step: u64, purpose: Purpose) -> ChaCha8Rng {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(b"augment!");
+    let mut rng = ChaCha8Rng::from_seed(key);
+    rng.set_stream(step.wrapping_mul(4).wrapping_add(purpose as u64));
+    rng
+}
+
 /// `n` viewpoints uniform in `range`.
 pub fn viewpoints(rng: &mut impl Rng, n: usize, range: &ViewpointRange) -> Vec<Viewpoint> {
     let mut draw = |[lo, hi]: [f64; 2]| {

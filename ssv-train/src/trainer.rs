@@ -17,7 +17,8 @@ use ssv_core::checkpoint::{prefix, Checkpoint};
 use ssv_core::rotation::rotation_matrices_from_cos_sin;
 use ssv_core::{ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
 
-use crate::config::TrainConfig;
+use crate::augment;
+use crate::config::{AdversarialLoss, TrainConfig};
 use crate::error::{Result, TrainError};
 use crate::losses;
 use crate::optim::Adam;
@@ -363,6 +364,9 @@ impl Trainer {
             &self.device,
         )?;
         let eps = sampling::uniform(&mut rng, b, &self.device)?;
+        let adversarial = &cfg.adversarial;
+        let augmenting = adversarial.augment.enabled();
+        let mut aug_rng = sampling::augment_rng(self.seed, self.step, Purpose::VStep);
         let mut totals = Totals::new(self.step);
         let out_real = self.v.forward(real)?;
         if on.dis || on.sv {
@@ -370,24 +374,55 @@ impl Trainer {
                 .s_frozen
                 .forward(&synth.rotations, &synth.styles)?
                 .detach();
-            // V's pass on S's images as they are, for L_dis, and for L_sv unless it learns from
-            // moved copies (a pass of its own, below).
-            let out_fake = match on.dis || cfg.sv_shift == 0.0 {
+            // V's pass on S's images as they are: the critic's unless it scores augmented
+            // copies, and L_sv's unless it learns from moved copies (passes of their own).
+            let out_fake = match (on.dis && !augmenting) || (on.sv && cfg.sv_shift == 0.0) {
                 true => Some(self.v.forward(&fake)?),
                 false => None,
             };
-            if let (true, Some(out_fake)) = (on.dis, &out_fake) {
+            if on.dis {
+                let (real_in, fake_in) = match augmenting {
+                    true => (
+                        augment::augment(&mut aug_rng, real, &adversarial.augment)?,
+                        augment::augment(&mut aug_rng, &fake, &adversarial.augment)?,
+                    ),
+                    false => (real.clone(), fake.clone()),
+                };
+                let (c_real, c_fake) = match (augmenting, &out_fake) {
+                    (false, Some(out_fake)) => (out_real.score.clone(), out_fake.score.clone()),
+                    _ => (
+                        self.v.forward(&real_in)?.score,
+                        self.v.forward(&fake_in)?.score,
+                    ),
+                };
                 let every = cfg.gradient_penalty_every;
-                let eps = self.step.is_multiple_of(every).then_some(&eps);
-                let d = losses::l_dis(&self.v, &out_real.score, &out_fake.score, real, &fake, eps)?;
-                totals.add("L_dis.wasserstein", &d.wasserstein, 1.0)?;
-                totals.add("L_dis.drift", &d.drift, w.drift)?;
-                if let Some(gp) = &d.gradient_penalty {
-                    totals.add(
-                        "L_dis.gradient_penalty",
-                        gp,
-                        w.gradient_penalty * every as f64,
-                    )?;
+                let penalise = self.step.is_multiple_of(every);
+                match adversarial.loss {
+                    AdversarialLoss::WganGp => {
+                        let eps = penalise.then_some(&eps);
+                        let d = losses::l_dis(&self.v, &c_real, &c_fake, &real_in, &fake_in, eps)?;
+                        totals.add("L_dis.wasserstein", &d.wasserstein, 1.0)?;
+                        totals.add("L_dis.drift", &d.drift, w.drift)?;
+                        if let Some(gp) = &d.gradient_penalty {
+                            totals.add(
+                                "L_dis.gradient_penalty",
+                                gp,
+                                w.gradient_penalty * every as f64,
+                            )?;
+                        }
+                    }
+                    AdversarialLoss::LogisticR1 => {
+                        let logistic = losses::l_dis_logistic(&c_real, &c_fake)?;
+                        totals.add("L_dis.logistic", &logistic, 1.0)?;
+                        if penalise && adversarial.r1_gamma > 0.0 {
+                            let r1 = losses::r1_penalty(&self.v, &real_in)?;
+                            totals.add(
+                                "L_dis.r1",
+                                &r1,
+                                adversarial.r1_gamma / 2.0 * every as f64,
+                            )?;
+                        }
+                    }
                 }
             }
             if on.sv {
@@ -431,6 +466,11 @@ impl Trainer {
             let l_dis = wass + w.drift * drift + w.gradient_penalty * gp;
             terms.insert("L_dis".into(), l_dis);
         }
+        if let Some(logistic) = terms.get("L_dis.logistic") {
+            let r1 = terms.get("L_dis.r1").copied().unwrap_or_default();
+            let l_dis = logistic + cfg.adversarial.r1_gamma / 2.0 * r1;
+            terms.insert("L_dis".into(), l_dis);
+        }
         Ok((loss, terms))
     }
 
@@ -449,16 +489,33 @@ impl Trainer {
         };
         let mut totals = Totals::new(self.step);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
-        if on.adv || sv_pair {
-            let out = self.v_frozen.forward(&images)?;
-            if on.adv {
-                totals.add("L_adv", &losses::l_adv(&out.score)?, 1.0)?;
-            }
-            if sv_pair {
-                let pair = losses::l_sv_pair(&out, &synth.styles, &synth.targets)?;
-                totals.add("L_sv,pair.style", &pair.style, w.style)?;
-                totals.add("L_sv,pair.viewpoint", &pair.viewpoint, w.viewpoint)?;
-            }
+        let adversarial = &cfg.adversarial;
+        let augmenting = adversarial.augment.enabled();
+        // V's pass on S's images as they are, for L_sv,pair, and for L_adv unless the critic
+        // scores augmented copies (a pass of its own).
+        let out = match sv_pair || (on.adv && !augmenting) {
+            true => Some(self.v_frozen.forward(&images)?),
+            false => None,
+        };
+        if on.adv {
+            let c_fake = match (&out, augmenting) {
+                (Some(out), false) => out.score.clone(),
+                _ => {
+                    let mut aug_rng = sampling::augment_rng(self.seed, self.step, Purpose::SStep);
+                    let augmented = augment::augment(&mut aug_rng, &images, &adversarial.augment)?;
+                    self.v_frozen.forward(&augmented)?.score
+                }
+            };
+            let l_adv = match adversarial.loss {
+                AdversarialLoss::WganGp => losses::l_adv(&c_fake)?,
+                AdversarialLoss::LogisticR1 => losses::l_adv_logistic(&c_fake)?,
+            };
+            totals.add("L_adv", &l_adv, 1.0)?;
+        }
+        if let (true, Some(out)) = (sv_pair, &out) {
+            let pair = losses::l_sv_pair(out, &synth.styles, &synth.targets)?;
+            totals.add("L_sv,pair.style", &pair.style, w.style)?;
+            totals.add("L_sv,pair.viewpoint", &pair.viewpoint, w.viewpoint)?;
         }
         if on.fc {
             let plain = Synthetic::new(

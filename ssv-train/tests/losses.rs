@@ -265,8 +265,56 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     let real = seeded((2, 3, r, r), 3);
     let fake = seeded((2, 3, r, r), 4);
     let eps = Tensor::new(&[0.25f64, 0.6], &CPU).unwrap();
-    let gp = || losses::gradient_penalty(&v, &real, &fake, &eps).unwrap();
-    let grads = gp().backward().unwrap();
+    check_weight_gradients(&vars, || {
+        losses::gradient_penalty(&v, &real, &fake, &eps).unwrap()
+    });
+}
+
+#[test]
+fn r1_value_matches_finite_difference_input_gradients() {
+    let (_vars, v) = tiny_v();
+    let real = seeded((2, 3, 32, 32), 5);
+    let r1 = scalar(&losses::r1_penalty(&v, &real).unwrap());
+    // Independent route: per image, ||grad_x c||^2 is the squared derivative of c along the
+    // gradient's own unit direction. V's minibatch stddev couples the images, so each image is
+    // moved within its batch and the batch's summed score is differenced.
+    let xv = Var::from_tensor(&real).unwrap();
+    let score = v.forward(xv.as_tensor()).unwrap().score;
+    let grad = score.sum_all().unwrap().backward().unwrap();
+    let grad = grad.get(xv.as_tensor()).unwrap().clone();
+    let h = 1e-6;
+    let c = |x: &Tensor| scalar(&v.forward(x).unwrap().score.sum_all().unwrap());
+    let mut expected = 0.0;
+    for i in 0..2 {
+        let mut mask = vec![0f64; 2];
+        mask[i] = 1.0;
+        let mask = Tensor::from_vec(mask, (2, 1, 1, 1), &CPU).unwrap();
+        let g = grad.broadcast_mul(&mask).unwrap();
+        let norm = scalar(&g.sqr().unwrap().sum_all().unwrap()).sqrt();
+        let u = (g / norm).unwrap();
+        let fd = (c(&(&real + (&u * h).unwrap()).unwrap())
+            - c(&(&real - (&u * h).unwrap()).unwrap()))
+            / (2.0 * h);
+        expected += fd * fd / 2.0;
+    }
+    assert!(
+        (r1 - expected).abs() < 1e-6 * (1.0 + expected),
+        "{r1} vs {expected}"
+    );
+}
+
+#[test]
+fn r1_weight_gradients_match_finite_differences() {
+    // As for the WGAN-GP penalty: a double backward, against central differences of R1.
+    let (vars, v) = tiny_v();
+    let real = seeded((2, 3, 32, 32), 6);
+    check_weight_gradients(&vars, || losses::r1_penalty(&v, &real).unwrap());
+}
+
+/// Autograd's gradient of `loss()` against central differences at three entries of five of
+/// V's weight tensors, from the stem to the score.
+fn check_weight_gradients(vars: &VarMap, loss: impl Fn() -> Tensor) {
+    let grads = loss().backward().unwrap();
     let data = vars.data().lock().unwrap();
     let mut checked = 0;
     for name in [
@@ -294,9 +342,9 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
             bump[k] = h;
             let bump = Tensor::from_vec(bump, w0.shape(), &CPU).unwrap();
             var.set(&(&w0 + &bump).unwrap()).unwrap();
-            let plus = scalar(&gp());
+            let plus = scalar(&loss());
             var.set(&(&w0 - &bump).unwrap()).unwrap();
-            let minus = scalar(&gp());
+            let minus = scalar(&loss());
             var.set(&w0).unwrap();
             let fd = (plus - minus) / (2.0 * h);
             assert!(
@@ -308,4 +356,44 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
         }
     }
     assert_eq!(checked, 15);
+}
+
+#[test]
+fn softplus_and_the_logistic_losses_by_hand() {
+    let x = Tensor::new(&[0.0f64, 2.0, -3.0, 800.0, -800.0], &CPU).unwrap();
+    let sp: Vec<f64> = losses::softplus(&x).unwrap().to_vec1().unwrap();
+    let expected = [
+        2f64.ln(),
+        (1.0 + 2f64.exp()).ln(),
+        (1.0 + (-3f64).exp()).ln(),
+        800.0,
+        0.0,
+    ];
+    for (a, b) in sp.iter().zip(expected) {
+        assert!((a - b).abs() < 1e-12, "{sp:?}");
+    }
+    let real = Tensor::new(&[1.0f64, -2.0], &CPU).unwrap();
+    let fake = Tensor::new(&[0.5f64, 3.0], &CPU).unwrap();
+    let ln1pe = |t: f64| (1.0 + t.exp()).ln();
+    // mean softplus(-c_real) + mean softplus(c_fake).
+    let dis = (ln1pe(-1.0) + ln1pe(2.0)) / 2.0 + (ln1pe(0.5) + ln1pe(3.0)) / 2.0;
+    assert!((scalar(&losses::l_dis_logistic(&real, &fake).unwrap()) - dis).abs() < 1e-12);
+    let adv = (ln1pe(-0.5) + ln1pe(-3.0)) / 2.0;
+    assert!((scalar(&losses::l_adv_logistic(&fake).unwrap()) - adv).abs() < 1e-12);
+}
+
+#[test]
+fn softplus_gradient_is_the_sigmoid() {
+    let x = Var::new(&[-30.0f64, -1.5, 0.0, 0.7, 40.0], &CPU).unwrap();
+    let grads = losses::softplus(x.as_tensor())
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let g: Vec<f64> = grads.get(x.as_tensor()).unwrap().to_vec1().unwrap();
+    for (xi, gi) in [-30.0f64, -1.5, 0.0, 0.7, 40.0].iter().zip(g) {
+        let sigmoid = 1.0 / (1.0 + (-xi).exp());
+        assert!((gi - sigmoid).abs() < 1e-12, "x {xi}: {gi} vs {sigmoid}");
+    }
 }

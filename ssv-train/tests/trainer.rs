@@ -8,6 +8,7 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ssv_core::{Checkpoint, ModelConfig};
+use ssv_train::config::{AdversarialLoss, AugmentConfig};
 use ssv_train::losses::flip_horizontal;
 use ssv_train::{StepLosses, TrainConfig, TrainError, Trainer};
 
@@ -325,4 +326,79 @@ fn a_style_only_imc_leaves_the_viewpoint_heads_alone() {
     };
     assert_eq!(moved(false), (true, true, true));
     assert_eq!(moved(true), (true, false, false));
+}
+
+#[test]
+fn the_logistic_game_logs_its_terms_and_r1_on_every_kth_step() {
+    let mut cfg = config();
+    cfg.adversarial.loss = AdversarialLoss::LogisticR1;
+    cfg.adversarial.r1_gamma = 0.5;
+    cfg.gradient_penalty_every = 2;
+    let mut t = Trainer::new(ModelConfig::tiny(), cfg.clone(), 1, &CPU).unwrap();
+    let losses = run(&mut t, 0..3);
+    for (k, l) in losses.iter().enumerate() {
+        assert!(!l.terms.contains_key("L_dis.wasserstein") && !l.terms.contains_key("L_dis.drift"));
+        assert_eq!(l.terms.contains_key("L_dis.r1"), k % 2 == 0, "step {k}");
+        let r1 = l.terms.get("L_dis.r1").copied().unwrap_or_default();
+        let expected = l.terms["L_dis.logistic"] + cfg.adversarial.r1_gamma / 2.0 * r1;
+        assert!((l.terms["L_dis"] - expected).abs() < 1e-9);
+        // softplus terms are positive; the critic starts near c = 0, where each is ln 2.
+        assert!(l.terms["L_adv"] > 0.0 && l.terms["L_dis.logistic"] > 0.0);
+    }
+    // L_dis.logistic is two softplus means, so at c near 0 about 2 ln 2.
+    assert!((losses[0].terms["L_dis.logistic"] - 2.0 * 2f64.ln()).abs() < 0.5);
+}
+
+#[test]
+fn augmentation_changes_the_critic_scores_and_leaves_the_lessons_unaugmented() {
+    let plain = config();
+    let mut augmented = config();
+    augmented.adversarial.augment = AugmentConfig::diffaugment();
+    let a = run(
+        &mut Trainer::new(ModelConfig::tiny(), plain, 4, &CPU).unwrap(),
+        0..1,
+    );
+    let mut t = Trainer::new(ModelConfig::tiny(), augmented, 4, &CPU).unwrap();
+    let b = run(&mut t, 0..1);
+    // The critic's scores change; the V step's lessons see the same unaugmented images (the S
+    // step's lessons differ anyway: V's step has moved V differently).
+    for name in ["L_dis.wasserstein", "L_adv"] {
+        assert_ne!(a[0].terms[name], b[0].terms[name], "{name}");
+    }
+    for name in ["L_sv.style", "L_sv.viewpoint", "L_imc", "L_sym", "L_fc"] {
+        assert_eq!(a[0].terms[name], b[0].terms[name], "{name}");
+    }
+}
+
+#[test]
+fn s_learns_through_augmented_critic_scores() {
+    // L_adv alone in the S step, with every image augmented: S's weights can only move if the
+    // gradient flows through the augmentation.
+    let mut cfg = config();
+    cfg.losses.sv_pair = false;
+    cfg.losses.fc = false;
+    cfg.adversarial.augment = AugmentConfig::diffaugment();
+    let mut t = Trainer::new(ModelConfig::tiny(), cfg, 2, &CPU).unwrap();
+    let before = s_tensors(&t);
+    t.s_step(4).unwrap();
+    let after = s_tensors(&t);
+    let moved = before
+        .iter()
+        .filter(|(name, w)| after[*name] != **w)
+        .count();
+    assert!(
+        moved > before.len() / 2,
+        "{moved} of {} S tensors moved",
+        before.len()
+    );
+}
+
+fn s_tensors(t: &Trainer) -> HashMap<String, Vec<f32>> {
+    t.checkpoint()
+        .unwrap()
+        .tensors
+        .into_iter()
+        .filter(|(name, _)| name.starts_with("s."))
+        .map(|(name, w)| (name, w.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect()
 }

@@ -1,7 +1,9 @@
 //! `scripts/python/results_table.py`, which writes the reproduction's report: a rerun replaces
 //! only the generated section and keeps the analysis written by hand, and the error-by-step
-//! table lists every scored checkpoint, the S-views table scores S's samples beside the mean
-//! angle, and the commands table lists each command once.
+//! tables give the mean and sd over the seeds and each seed's value, the error-by-step table
+//! lists every scored checkpoint (with KID where scored), the S-views table scores S's samples
+//! beside the mean angle, the runs table lists each run's CPUs, and the commands table lists
+//! each command once.
 
 use std::fs;
 use std::path::Path;
@@ -23,20 +25,54 @@ fn score(mean: f64) -> String {
     .to_string()
 }
 
-/// A work folder as `reproduce.sh` leaves it, with SSV-Full scored at `final_mae`.
+/// A work folder as `reproduce.sh` leaves it: SSV-Full trained with seeds 0 and 1, seed 0 scored
+/// at `final_mae` and seed 1 at `final_mae + 2`.
 fn work_folder(dir: &Path, final_mae: f64) {
-    fs::create_dir_all(dir.join("eval/steps")).unwrap();
-    fs::create_dir_all(dir.join("runs/full")).unwrap();
-    fs::write(dir.join("eval/full.json"), score(final_mae)).unwrap();
-    fs::write(dir.join("eval/steps/full-1000.json"), score(21.5)).unwrap();
-    fs::write(dir.join("eval/steps/full-2000.json"), score(17.25)).unwrap();
-    fs::write(dir.join("runs/full/metrics.jsonl"), "{}\n{}\n{}\n").unwrap();
+    for sub in [
+        "eval/steps",
+        "eval/s-views",
+        "eval/kid",
+        "runs/full/seed-0",
+        "runs/full/seed-1",
+    ] {
+        fs::create_dir_all(dir.join(sub)).unwrap();
+    }
+    fs::write(dir.join("eval/full-seed-0.json"), score(final_mae)).unwrap();
+    fs::write(dir.join("eval/full-seed-1.json"), score(final_mae + 2.0)).unwrap();
+    fs::write(dir.join("eval/steps/full-seed-0-1000.json"), score(21.5)).unwrap();
+    fs::write(dir.join("eval/steps/full-seed-1-1000.json"), score(22.5)).unwrap();
+    fs::write(dir.join("eval/steps/full-seed-0-2000.json"), score(17.25)).unwrap();
+    fs::write(
+        dir.join("eval/kid/full-seed-0-1000.json"),
+        r#"{"kid": 0.012}"#,
+    )
+    .unwrap();
+    fs::write(
+        dir.join("eval/kid/full-seed-1-1000.json"),
+        r#"{"kid": 0.014}"#,
+    )
+    .unwrap();
+    for seed in ["seed-0", "seed-1"] {
+        let run = dir.join("runs/full").join(seed);
+        fs::write(run.join("ckpt-2000.safetensors"), "").unwrap();
+        fs::write(run.join("done"), "steps=2000\n").unwrap();
+    }
+    // Seed 0 was interrupted once and resumed on another machine.
+    fs::write(
+        dir.join("runs/full/seed-0/cpu.txt"),
+        "2026-01-01T00:00:00Z\tCPU A\tAVX-512\t100\t137\n2026-01-02T00:00:00Z\tCPU B\tAVX2 only\t50\t0\n",
+    )
+    .unwrap();
+    fs::write(
+        dir.join("runs/full/seed-1/cpu.txt"),
+        "2026-01-01T00:00:00Z\tCPU A\tAVX-512\t120\t0\n",
+    )
+    .unwrap();
     // S's samples read by the supervised V: a score, S's labels and the judge's calibration
     // images (the two with azimuth 10 and 20; the others, 30 and 40, are scored).
-    let drawn = dir.join("s-views/full");
-    fs::create_dir_all(dir.join("eval/s-views")).unwrap();
+    let drawn = dir.join("s-views/full-seed-0");
     fs::create_dir_all(&drawn).unwrap();
-    fs::write(dir.join("eval/s-views/full.json"), score(9.0)).unwrap();
+    fs::write(dir.join("eval/s-views/full-seed-0.json"), score(9.0)).unwrap();
     let labels = "file,azimuth_deg,elevation_deg,tilt_deg\n\
                   images/0.png,10,0,1\nimages/1.png,20,0,1\nimages/2.png,30,5,1\nimages/3.png,40,-5,1\n";
     fs::write(drawn.join("labels.csv"), labels).unwrap();
@@ -46,7 +82,7 @@ fn work_folder(dir: &Path, final_mae: f64) {
             json!({"images": ["images/0.png", "images/1.png"]}).to_string()})),
     )
     .unwrap();
-    let log = "ssv-train train --minutes 1\t60\nssv-train calibrate\t1\nssv-train calibrate\t2\n";
+    let log = "ssv-train train --steps 2000\t60\nssv-train calibrate\t1\nssv-train calibrate\t2\n";
     fs::write(dir.join("commands.log"), log).unwrap();
 }
 
@@ -62,8 +98,16 @@ fn write_report(work: &Path, out: &Path) {
     let script = Path::new(MANIFEST_DIR).join("../scripts/python/results_table.py");
     let output = Command::new("python3")
         .arg(script)
-        .args(["--minutes", "1", "--preset", "tiny", "--category", "head"])
-        .args(["--methods", "full", "--calibration", "linear"])
+        .args([
+            "--steps",
+            "2000",
+            "--supervised-minutes",
+            "1",
+            "--preset",
+            "tiny",
+        ])
+        .args(["--category", "head", "--methods", "full", "--seeds", "0,1"])
+        .args(["--calibration", "linear"])
         .arg("--work")
         .arg(work)
         .arg("--out")
@@ -85,19 +129,37 @@ fn rerun_replaces_the_generated_section_and_keeps_the_analysis() {
     write_report(&work, &report);
     let first = fs::read_to_string(&report).unwrap();
     assert!(first.starts_with(BEGIN), "{first}");
-    assert!(first.contains("| SSV-Full | 16.0 | 15.0 | 14.0 | **15.0** | 30.0 | 0.500 | 900 | 3 |"));
+    // Mean ± sd over the seeds, then each seed's; the per-angle columns are means.
     assert!(
-        first.contains("| 1000 | 21.5 (22.5 / 21.5 / 20.5) |"),
+        first.contains(
+            "| SSV-Full | 17.0 | 16.0 | 15.0 | **16.0 ± 1.4** (s0 15.0, s1 17.0) | 32.0 | 0.500 \
+             | 900 | 2000, 2000 |"
+        ),
         "{first}"
     );
+    // By step: the seeds that reached it; KID x1000 beside the error where it was scored.
     assert!(
-        first.contains("| 2000 | 17.2 (18.2 / 17.2 / 16.2) |"),
+        first.contains("| 1000 | 22.0 ± 0.7 (s0 21.5, s1 22.5) | 13.0 ± 1.4 (s0 12.0, s1 14.0) |"),
         "{first}"
     );
+    assert!(first.contains("| 2000 | 17.2 (s0 only) | - |"), "{first}");
 
-    // S's viewpoints as the supervised V reads them, beside the mean angle of S's own labels.
+    // S's viewpoints as the supervised V reads them; the mean angle of S's own labels in the text.
     assert!(
-        first.contains("| SSV-Full | 10.0 | 9.0 | 8.0 | **9.0** | 18.0 | 20.0 / 5.0 / 0.0 |"),
+        first.contains("| SSV-Full | 10.0 | 9.0 | 8.0 | **9.0** (s0 only) | 18.0 |"),
+        "{first}"
+    );
+    assert!(
+        first.contains("(azimuth / elevation / tilt: 20.0 / 5.0 / 0.0)"),
+        "{first}"
+    );
+    // Every run with its steps, summed wall time, invocations and CPUs.
+    assert!(
+        first.contains("| SSV-Full | 0 | 2000 | 150 | 2 | CPU A (AVX-512); CPU B (AVX2 only) |"),
+        "{first}"
+    );
+    assert!(
+        first.contains("| SSV-Full | 1 | 2000 | 120 | 1 | CPU A (AVX-512) |"),
         "{first}"
     );
     // A command run twice (a rerun's calibration) is listed once, with its last wall time.
@@ -110,7 +172,7 @@ fn rerun_replaces_the_generated_section_and_keeps_the_analysis() {
     write_report(&work, &report);
     let second = fs::read_to_string(&report).unwrap();
     assert!(
-        second.contains("**12.0**") && !second.contains("**15.0**"),
+        second.contains("**13.0 ± 1.4**") && !second.contains("**16.0 ± 1.4**"),
         "{second}"
     );
     assert!(second.ends_with(analysis), "{second}");

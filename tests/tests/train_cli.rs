@@ -145,6 +145,11 @@ fn train_resume_and_infer() {
         serde_json::from_str(&std::fs::read_to_string(a.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["model"]["preset"], "tiny");
     assert_eq!(config["train"]["batch_size"], 4);
+    // Without --recipe or --config the run gets the faces recipe, every value recorded.
+    assert_eq!(config["train"]["recipe"], "faces");
+    assert_eq!(config["train"]["gradient_penalty_every"], 4);
+    assert_eq!(config["train"]["adam"]["lr"], 2e-3);
+    assert_eq!(config["train"]["adversarial"]["loss"], "wgan_gp");
 
     // A run folder with checkpoints is not overwritten.
     let again = train(&data, &a, &["--steps", "6"]);
@@ -245,6 +250,66 @@ fn bad_inputs_get_clear_errors() {
     );
     assert!(!out.status.success());
     assert!(stderr(&out).contains("bad.json"), "{}", stderr(&out));
+    let out = train(
+        &empty,
+        &tmp.path().join("run3"),
+        &["--steps", "2", "--recipe", "fast"],
+    );
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("released"),
+        "lists the recipes: {}",
+        stderr(&out)
+    );
+}
+
+#[test]
+fn a_config_file_overrides_the_named_recipe() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    image_folder(&data);
+    let cfg = tmp.path().join("game.json");
+    std::fs::write(
+        &cfg,
+        r#"{"adversarial": {"loss": "logistic_r1", "augment": {"translation": 0.125}}}"#,
+    )
+    .unwrap();
+    let run = tmp.path().join("run");
+    let out = train(
+        &data,
+        &run,
+        &[
+            "--steps",
+            "2",
+            "--recipe",
+            "released",
+            "--config",
+            cfg.to_str().unwrap(),
+        ],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let config: Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    let train = &config["train"];
+    assert_eq!(train["recipe"], "released");
+    assert_eq!(train["gradient_penalty_every"], 1, "the released value");
+    assert_eq!(train["adversarial"]["loss"], "logistic_r1");
+    assert_eq!(train["adversarial"]["augment"]["translation"], 0.125);
+    assert_eq!(
+        train["adversarial"]["augment"]["p"], 1.0,
+        "unnamed members keep theirs"
+    );
+    let names: Vec<String> = losses(&run)[0]
+        .as_object()
+        .unwrap()
+        .keys()
+        .cloned()
+        .collect();
+    assert!(names.iter().any(|n| n == "L_dis.logistic"), "{names:?}");
+    assert!(
+        names.iter().any(|n| n == "L_dis.r1"),
+        "step 0 computes R1: {names:?}"
+    );
 }
 
 #[test]
