@@ -357,8 +357,8 @@ def main() -> None:
     out = []
     out.append(f"# Reproduction: the paper's Table 1 on synthetic {args.category}s\n")
     calibration = {
-        "linear": "the per-angle linear map of SPEC section 6",
-        "rotation": "the rotation alignment of SPEC section 6 (azimuth covers the full circle)",
+        "linear": "the per-angle linear map of [the method, evaluation](method.md#evaluation)",
+        "rotation": "the rotation alignment of [the method, evaluation](method.md#evaluation) (azimuth covers the full circle)",
     }[args.calibration]
     side = ("two runs side by side on one core each" if args.jobs >= 2
             else "one run at a time on two threads")
