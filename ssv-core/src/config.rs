@@ -133,13 +133,14 @@ pub struct ModelConfig {
 }
 
 /// The named presets.
-pub const PRESETS: [&str; 7] = [
+pub const PRESETS: [&str; 8] = [
     "paper",
     "paper-car",
     "official",
     "small",
     "mini",
     "mini-16",
+    "mini-16-wide",
     "tiny",
 ];
 
@@ -161,6 +162,7 @@ impl ModelConfig {
             "small" => Self::small(),
             "mini" => Self::mini(),
             "mini-16" => Self::mini_16(),
+            "mini-16-wide" => Self::mini_16_wide(),
             "tiny" => Self::tiny(),
             _ => return None,
         })
@@ -258,6 +260,24 @@ impl ModelConfig {
                 ..s
             }),
             ..mini
+        }
+    }
+
+    /// `mini-16`'s V with a wider S (more channels in the rotated volume and in the 2D
+    /// blocks that draw hair and skin): S about 1.6x `mini-16`'s, V+S under 1.5x, for S's
+    /// realism at the same V.
+    pub fn mini_16_wide() -> Self {
+        let mini_16 = Self::mini_16();
+        let s = mini_16.s.expect("mini-16 has an S");
+        Self {
+            preset: "mini-16-wide".into(),
+            s: Some(SConfig {
+                blocks3d: vec![64, 32, 12],
+                post_rotation: vec![12, 12],
+                blocks2d: vec![96, 48],
+                ..s
+            }),
+            ..mini_16
         }
     }
 

@@ -17,6 +17,10 @@ pub struct TrainConfig {
     pub adam: AdamConfig,
     /// Multiplies the learning rate of S's mapping MLP (SPEC section 4: 0.01x the rest).
     pub mapping_lr_scale: f64,
+    /// Multiplies the learning rate of all of S (on top of `mapping_lr_scale`), so that the
+    /// two players learn at rates of their own (TTUR; Heusel et al. 2017). 1: one rate, the
+    /// paper's way.
+    pub s_lr_scale: f64,
     /// Decay of the moving average of S used for samples and evaluation.
     pub ema_decay: f64,
     pub weights: LossWeights,
@@ -46,6 +50,14 @@ pub struct TrainConfig {
     /// for the azimuth instead of a turn of the car; started once S turns the car, it keeps
     /// the turn (`docs/results-cars.md`).
     pub sv_pair_from: u64,
+    /// V's lesson from S's images `L_sv` starts at this step; before it, V learns only as S's
+    /// critic and from the real images (`L_imc`, `L_sym`), so that S draws faces before V
+    /// learns viewpoints from them (0: from the start, the paper's way).
+    pub sv_from: u64,
+    /// V learns `L_sv` from the moving average of S rather than from S itself (false: the
+    /// paper's way). The average draws steadier, less noisy images (they are what
+    /// `ssv-train sample` and `kid` show); the critic still scores the live S.
+    pub sv_from_average: bool,
     /// The game between S and V's critic (`L_dis`, `L_adv`), and the augmentation of the
     /// images the critic scores.
     pub adversarial: AdversarialConfig,
@@ -58,6 +70,7 @@ impl Default for TrainConfig {
             batch_size: 8,
             adam: AdamConfig::default(),
             mapping_lr_scale: 0.01,
+            s_lr_scale: 1.0,
             ema_decay: 0.999,
             weights: LossWeights::default(),
             losses: EnabledLosses::default(),
@@ -67,6 +80,8 @@ impl Default for TrainConfig {
             sv_shift: 0.0,
             imc_style_only: false,
             sv_pair_from: 0,
+            sv_from: 0,
+            sv_from_average: false,
             adversarial: AdversarialConfig::default(),
         }
     }
@@ -106,6 +121,12 @@ impl TrainConfig {
         let a = &self.adam;
         if !(a.lr > 0.0 && a.lr.is_finite()) {
             return Err(format!("adam.lr must be positive, got {}", a.lr));
+        }
+        if !(self.s_lr_scale > 0.0 && self.s_lr_scale.is_finite()) {
+            return Err(format!(
+                "s_lr_scale must be positive, got {}",
+                self.s_lr_scale
+            ));
         }
         if !(0.0..1.0).contains(&a.beta1) || !(0.0..1.0).contains(&a.beta2) {
             return Err(format!(
@@ -555,5 +576,12 @@ mod tests {
         let mut cfg = TrainConfig::default();
         cfg.sampling.tilt = [1.0, -1.0];
         assert!(cfg.validate().unwrap_err().contains("tilt"));
+        for bad in [0.0, -1.0, f64::NAN] {
+            let cfg = TrainConfig {
+                s_lr_scale: bad,
+                ..TrainConfig::default()
+            };
+            assert!(cfg.validate().unwrap_err().contains("s_lr_scale"));
+        }
     }
 }

@@ -14,6 +14,7 @@ pub mod baseline;
 pub mod bench;
 pub mod calibrate;
 pub mod config;
+pub mod critic;
 pub mod data;
 pub mod error;
 pub mod eval;

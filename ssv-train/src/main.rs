@@ -232,6 +232,29 @@ enum Command {
         #[command(flatten)]
         device: DeviceArg,
     },
+    /// Whether V's critic has learned its training images by heart (ADA's heuristics r_v and
+    /// r_t): its scores on training images, held-out real images and S's images
+    Critic {
+        /// A run checkpoint (ckpt-STEP.safetensors of a training run)
+        #[arg(long, value_name = "CKPT.safetensors")]
+        model: PathBuf,
+        /// The images the run trained on
+        #[arg(long)]
+        train: PathBuf,
+        /// Real images of the same collection that the run never saw
+        #[arg(long)]
+        held_out: PathBuf,
+        /// Images of each source (fewer when a folder holds fewer)
+        #[arg(long, default_value_t = 1000)]
+        n: usize,
+        /// Chooses the images, and S's viewpoints and styles
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
     /// Render a labeled synthetic collection: DIR/images/*.png and DIR/labels.csv
     Synth {
         /// head or car
@@ -517,6 +540,41 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Critic {
+            model,
+            train,
+            held_out,
+            n,
+            seed,
+            json,
+            device,
+        } => {
+            if n < 2 {
+                bail!("--n must be at least 2");
+            }
+            let device = device.open()?;
+            let report =
+                ssv_train::critic::critic_report(&model, &train, &held_out, n, seed, &device)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                for (name, s) in [
+                    ("training images", report.train),
+                    ("held-out images", report.held_out),
+                    ("S's images", report.synthetic),
+                ] {
+                    println!(
+                        "{name:<16} {:>5}  score {:+.4} (sd {:.4})",
+                        s.n, s.mean, s.sd
+                    );
+                }
+                println!(
+                    "step {}: r_v {:.3} (0: unseen images score as training ones; 1: as S's), r_t {:.3}",
+                    report.step, report.r_v, report.r_t
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Synth {
             category,
             n,
@@ -770,12 +828,12 @@ fn presets(json: bool) -> Result<ExitCode> {
         println!("{}", serde_json::to_string(&table)?);
     } else {
         println!(
-            "{:<10} {:>10} {:>10} {:>10} {:>10}",
+            "{:<14} {:>10} {:>10} {:>10} {:>10}",
             "preset", "resolution", "style", "V GMACs", "S GMACs"
         );
         for (name, v) in &table {
             println!(
-                "{name:<10} {:>10} {:>10} {:>10.3} {:>10.3}",
+                "{name:<14} {:>10} {:>10} {:>10.3} {:>10.3}",
                 v["resolution"].as_u64().unwrap_or(0),
                 v["style_dim"].as_u64().unwrap_or(0),
                 v["v_gmacs"].as_f64().unwrap_or(0.0),

@@ -185,13 +185,13 @@ impl Trainer {
         let v_frozen = ViewpointNet::new(&model.v, frozen_view(&v_vars, device).pp(prefix::V))?;
         let s_frozen = SynthesisNet::new(&s_config, frozen_view(&s_vars, device).pp(prefix::S))?;
         let mapping = format!("{}.mapping.", prefix::S);
-        let scale = config.mapping_lr_scale;
+        let (mapping_scale, s_scale) = (config.mapping_lr_scale, config.s_lr_scale);
         let opt_v = Adam::new(&v_vars, config.adam.clone(), |_| 1.0)?;
         let opt_s = Adam::new(&s_vars, config.adam.clone(), |name| {
             if name.starts_with(&mapping) {
-                scale
+                s_scale * mapping_scale
             } else {
-                1.0
+                s_scale
             }
         })?;
         let phi = perceptual::build(&config.perceptual, device)?;
@@ -369,14 +369,26 @@ impl Trainer {
         let mut aug_rng = sampling::augment_rng(self.seed, self.step, Purpose::VStep);
         let mut totals = Totals::new(self.step);
         let out_real = self.v.forward(real)?;
-        if on.dis || on.sv {
+        let sv = on.sv && self.step >= cfg.sv_from;
+        if on.dis || sv {
             let fake = self
                 .s_frozen
                 .forward(&synth.rotations, &synth.styles)?
                 .detach();
+            // L_sv's images at the same viewpoints and styles, drawn by the moving average.
+            let averaged = match sv && cfg.sv_from_average {
+                true => Some(
+                    self.s_ema
+                        .forward(&synth.rotations, &synth.styles)?
+                        .detach(),
+                ),
+                false => None,
+            };
+            // Whether L_sv learns from S's images exactly as the critic gets them.
+            let sv_on_fake = averaged.is_none() && cfg.sv_shift == 0.0;
             // V's pass on S's images as they are: the critic's unless it scores augmented
-            // copies, and L_sv's unless it learns from moved copies (passes of their own).
-            let out_fake = match (on.dis && !augmenting) || (on.sv && cfg.sv_shift == 0.0) {
+            // copies, and L_sv's unless it learns from other images (passes of their own).
+            let out_fake = match (on.dis && !augmenting) || (sv && sv_on_fake) {
                 true => Some(self.v.forward(&fake)?),
                 false => None,
             };
@@ -425,12 +437,14 @@ impl Trainer {
                     }
                 }
             }
-            if on.sv {
+            if sv {
                 let out_sv = match out_fake {
-                    Some(out) if cfg.sv_shift == 0.0 => out,
-                    _ => self
-                        .v
-                        .forward(&sampling::shift(&mut rng, &fake, cfg.sv_shift)?)?,
+                    Some(out) if sv_on_fake => out,
+                    _ => {
+                        let lesson = averaged.as_ref().unwrap_or(&fake);
+                        self.v
+                            .forward(&sampling::shift(&mut rng, lesson, cfg.sv_shift)?)?
+                    }
                 };
                 let sv = losses::l_sv(&out_sv, &synth.styles, &synth.targets)?;
                 totals.add("L_sv.style", &sv.style, w.style)?;

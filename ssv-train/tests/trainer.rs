@@ -402,3 +402,80 @@ fn s_tensors(t: &Trainer) -> HashMap<String, Vec<f32>> {
         .map(|(name, w)| (name, w.flatten_all().unwrap().to_vec1().unwrap()))
         .collect()
 }
+
+#[test]
+fn the_viewpoint_lesson_starts_at_its_step() {
+    let has_sv = |l: &StepLosses| l.terms.contains_key("L_sv.viewpoint");
+    let mut late = config();
+    late.sv_from = 2;
+    let late = run(
+        &mut Trainer::new(ModelConfig::tiny(), late, 6, &CPU).unwrap(),
+        0..4,
+    );
+    assert_eq!(
+        late.iter().map(has_sv).collect::<Vec<_>>(),
+        [false, false, true, true]
+    );
+    // Until then it is the run without the lesson, step for step.
+    let mut without = config();
+    without.losses.sv = false;
+    let without = run(
+        &mut Trainer::new(ModelConfig::tiny(), without, 6, &CPU).unwrap(),
+        0..3,
+    );
+    assert_eq!(late[..2], without[..2]);
+    assert_ne!(late[2], without[2]);
+}
+
+#[test]
+fn s_learning_rate_scale_scales_s_updates_and_leaves_v_alone() {
+    // Adam's first update is lr * g / |g| per weight (beta1 = 0, bias-corrected), so from
+    // one start a doubled rate moves every S weight exactly twice as far.
+    let stepped = |scale: f64| {
+        let mut cfg = config();
+        cfg.s_lr_scale = scale;
+        let mut t = Trainer::new(ModelConfig::tiny(), cfg, 3, &CPU).unwrap();
+        let before = s_tensors(&t);
+        run(&mut t, 0..1);
+        (before, s_tensors(&t), v_tensors(&t))
+    };
+    let (before, once, v_once) = stepped(1.0);
+    let (_, twice, v_twice) = stepped(2.0);
+    assert_eq!(v_once, v_twice);
+    let mut moved = 0;
+    for (name, w0) in &before {
+        for ((a, b), w) in once[name].iter().zip(&twice[name]).zip(w0) {
+            let (d1, d2) = (a - w, b - w);
+            assert!(
+                (d2 - 2.0 * d1).abs() <= 1e-6 + 1e-3 * d1.abs(),
+                "{name}: moved {d1} at scale 1, {d2} at scale 2"
+            );
+            moved += usize::from(d1 != 0.0);
+        }
+    }
+    assert!(moved > 0, "no S weight moved");
+}
+
+#[test]
+fn the_averaged_lesson_is_the_live_one_exactly_when_the_average_is_s() {
+    let sv_terms = |average: bool, decay: f64| {
+        let mut cfg = config();
+        cfg.sv_from_average = average;
+        cfg.ema_decay = decay;
+        run(
+            &mut Trainer::new(ModelConfig::tiny(), cfg, 7, &CPU).unwrap(),
+            0..3,
+        )
+        .iter()
+        .map(|l| l.terms["L_sv.viewpoint"])
+        .collect::<Vec<_>>()
+    };
+    // Decay 0: the average is S after every S step, so V learns from the same images.
+    for (a, b) in sv_terms(true, 0.0).iter().zip(sv_terms(false, 0.0)) {
+        assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "{a} against {b}");
+    }
+    // Decay 1: the average stays at the initial S, which S leaves after its first step.
+    let (average, live) = (sv_terms(true, 1.0), sv_terms(false, 1.0));
+    assert_eq!(average[0], live[0]);
+    assert!(average[1..].iter().zip(&live[1..]).all(|(a, b)| a != b));
+}

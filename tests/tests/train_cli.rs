@@ -151,6 +151,42 @@ fn train_resume_and_infer() {
     assert_eq!(config["train"]["adam"]["lr"], 2e-3);
     assert_eq!(config["train"]["adversarial"]["loss"], "wgan_gp");
 
+    // The critic's overfitting check: a held-out folder that is the training folder itself
+    // scores exactly as it does (r_v = 0); a V-only file is refused, named.
+    let critic = ssv_train(&[
+        "critic",
+        "--model",
+        a.join("ckpt-6.safetensors").to_str().unwrap(),
+        "--train",
+        data.to_str().unwrap(),
+        "--held-out",
+        data.to_str().unwrap(),
+        "--n",
+        "100",
+        "--json",
+    ]);
+    assert!(critic.status.success(), "{}", stderr(&critic));
+    let report: Value = serde_json::from_slice(&critic.stdout).unwrap();
+    assert_eq!(report["step"], 6);
+    assert_eq!(report["train"], report["held_out"]);
+    assert_eq!(report["r_v"], 0.0);
+    assert_eq!(report["synthetic"]["n"], 100);
+    let v_only = ssv_train(&[
+        "critic",
+        "--model",
+        a.join("v-latest.safetensors").to_str().unwrap(),
+        "--train",
+        data.to_str().unwrap(),
+        "--held-out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(!v_only.status.success());
+    assert!(
+        stderr(&v_only).contains("v-latest.safetensors"),
+        "{}",
+        stderr(&v_only)
+    );
+
     // A run folder with checkpoints is not overwritten.
     let again = train(&data, &a, &["--steps", "6"]);
     assert!(!again.status.success());
