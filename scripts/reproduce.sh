@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The paper's Table 1 on our own data (synthetic heads): SSV-Full, its two ablations, a supervised
 # upper bound and a frozen-feature baseline, all with the same network, each trained once per seed,
-# calibrated on 100 labeled test images and scored on the other 900 (SPEC section 6).
+# calibrated on 100 labeled test images and scored on the other 900 (docs/method.md, "Evaluation").
 # With --category car (what scripts/reproduce-cars.sh runs): SSV-Full, SSV-Full with the late
 # paired lesson and the supervised bound on synthetic cars (full-circle azimuth), calibrated by the
 # rotation alignment, reported by median geodesic error and Acc@pi/6.
@@ -114,8 +114,8 @@ case "$category" in
         all_methods=(full late-pair supervised)
         calibration=rotation
         report=results-cars
-        # Full-circle azimuth, elevation from 35 degrees above to 5 below (negative is above in
-        # SPEC's y-down convention; see docs/synthetic-data.md), tilt +-10 degrees.
+        # Full-circle azimuth, elevation from 35 degrees above to 5 below (negative is above
+        # with y down, docs/synthetic-data.md), tilt +-10 degrees.
         ranges='"azimuth": [-3.14159, 3.14159], "elevation": [-0.611, 0.087], "tilt": [-0.175, 0.175]'
         preset=${preset:-mini-16}  # as for heads (above), and as docs/results-cars.md was measured
         ;;

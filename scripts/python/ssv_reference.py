@@ -1,6 +1,6 @@
 """An independent numpy implementation of the SSV viewpoint network V (inference semantics).
 
-Written from `weights-format.md` (and SPEC section 4 / supplementary Table 4 of the paper), not
+Written from `weights-format.md` (and docs/method.md, "Networks", and supplementary Table 4 of the paper), not
 from the Rust code, so that `tests/tests/python_interop.rs` can check `ViewpointNet::predict`
 against it. Everything is computed in float64 with direct-definition loops (a convolution is a
 sum over its kernel taps), favouring clarity over speed: it is a reference, not a runtime.

@@ -1,4 +1,4 @@
-//! Convolution speed on the shapes of V (SPEC section 4): `ssv_core`'s implicit-GEMM conv2d
+//! Convolution speed on the shapes of V (docs/method.md, "Networks"): `ssv_core`'s implicit-GEMM conv2d
 //! against candle's built-in conv2d and against a plain candle matmul of the same FLOPs, all
 //! timed in the same run, variants interleaved repeat by repeat so that a noisy host slows them
 //! alike. Prints medians of the repeats.
@@ -18,7 +18,7 @@ use std::time::Instant;
 /// One conv layer: (Cin, Cout, kernel, padding, H = W).
 type Layer = (usize, usize, usize, usize, usize);
 
-/// The released V after its 128^2 stem (SPEC section 4): ~21 GMACs.
+/// The released V after its 128^2 stem (docs/method.md, "Networks"): ~21 GMACs.
 const OFFICIAL: [Layer; 11] = [
     (3, 256, 1, 0, 64),
     (256, 512, 3, 1, 64),

@@ -1,4 +1,4 @@
-//! Viewpoint calibration (paper Sec. 5 "Viewpoint calibration", SPEC section 6).
+//! Viewpoint calibration (paper Sec. 5 "Viewpoint calibration"; docs/method.md, "Evaluation").
 //!
 //! Self-supervised angles live in V's own frame; a calibration fitted on a few labeled images
 //! maps them to a dataset's frame. It is stored in the checkpoint's metadata (`ssv.calibration`)

@@ -1,9 +1,9 @@
-//! Loading the authors' released VPNet weights (SPEC section 4, `weights-format.md`).
+//! Loading the authors' released VPNet weights (docs/method.md, "Networks"; `weights-format.md`).
 //!
 //! Their network descends from a progressive-growing discriminator with nine resolution
 //! levels, indexed so that level 8 runs at 4x4 and level `k` at `4 * 2^(8 - k)`: at 128 px the
 //! levels used are 3 (128^2) to 8. Their forward pass discards level 3's output and restarts
-//! from level 4's `from_rgb` (SPEC section 4), which is what `VConfig::skip_first_block`
+//! from level 4's `from_rgb` (docs/method.md, "Networks"), which is what `VConfig::skip_first_block`
 //! reproduces. Levels 0-2 and the other `from_rgb` convs are leftovers of progressive growing:
 //! they are read and listed in [`Checkpoint::ignored`], not computed.
 //!
