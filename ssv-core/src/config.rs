@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Sizes of the viewpoint network V (supplementary Table 4, SPEC section 4).
+/// Sizes of the viewpoint network V (supplementary Table 4; docs/method.md, "Networks").
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct VConfig {
     /// Input side in pixels; `resolution / 2^blocks.len()` must be 4.
@@ -23,7 +23,7 @@ pub struct VConfig {
     pub style_dim: usize,
     /// The released network's forward pass discards its first block's output and restarts
     /// from a second 1x1 stem (`stem_skip`, 3 -> `block_channels[0]`) applied to the input
-    /// (SPEC section 4). The first block's tensors are still part of the checkpoint.
+    /// (docs/method.md, "Networks"). The first block's tensors are still part of the checkpoint.
     #[serde(default)]
     pub skip_first_block: bool,
 }
@@ -57,7 +57,7 @@ impl VConfig {
     }
 }
 
-/// Sizes of the synthesis network S (supplementary Table 5, SPEC section 4).
+/// Sizes of the synthesis network S (supplementary Table 5; docs/method.md, "Networks").
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SConfig {
     /// Size of each style half (z3 and z2); the style code is `2 * style_half`.
@@ -168,8 +168,8 @@ impl ModelConfig {
         })
     }
 
-    /// Supplementary Tables 4 and 5 at 128 px with the released code's channel counts (SPEC
-    /// section 4); `style_half` is 64 for faces and 100 for the other categories.
+    /// Supplementary Tables 4 and 5 at 128 px with the released code's channel counts
+    /// (docs/method.md, "Networks"); `style_half` is 64 for faces and 100 for the other categories.
     pub fn paper(style_half: usize) -> Self {
         Self {
             preset: "paper".into(),
@@ -367,9 +367,9 @@ mod tests {
 
     #[test]
     fn mac_counts_match_hand_computed_values() {
-        // The released V (SPEC section 4: "about 21 GMACs"): 3->256 on the pooled 64^2 image,
-        // 3x3 convs 256->512 and 512->512 at 64^2, 512->512 pairs at 32^2, 16^2 and 8^2,
-        // 513->512 3x3 and 512->512 4x4 at 4^2, heads.
+        // The released V (docs/method.md, "Networks": about 21 GMACs): 3->256 on the pooled
+        // 64^2 image, 3x3 convs 256->512 and 512->512 at 64^2, 512->512 pairs at 32^2, 16^2
+        // and 8^2, 513->512 3x3 and 512->512 4x4 at 4^2, heads.
         let v = ModelConfig::preset("official").unwrap().v;
         let conv = |side: u64, i: u64, o: u64| side * side * 9 * i * o;
         let expected = 64 * 64 * 3 * 256

@@ -1,6 +1,6 @@
-//! Rotation matrices from viewpoints and the geodesic distance (SPEC section 3, paper Sec. 4
-//! and 5: S rotates its 3D features by `R(v)`, errors are geodesic distances, full-circle
-//! categories are calibrated by a best rotation alignment).
+//! Rotation matrices from viewpoints and the geodesic distance (docs/method.md, "Angles and
+//! rotations"; paper Sec. 4 and 5: S rotates its 3D features by `R(v)`, errors are geodesic
+//! distances, full-circle categories are calibrated by a best rotation alignment).
 //!
 //! Convention: `R = R_az(a) R_el(e) R_ct(t)` with
 //! `R_az = [[c,0,s],[0,1,0],[-s,0,c]]` (about y), `R_el = [[1,0,0],[0,c,-s],[0,s,c]]` (about x)
@@ -51,8 +51,8 @@ pub fn viewpoint_from_matrix(r: &Matrix3<f64>) -> Viewpoint {
     }
 }
 
-/// The rotation angle of `r1^T r2` in radians, in `[0, pi]` (SPEC section 3:
-/// `||log(r1^T r2)||_F / sqrt(2)`).
+/// The rotation angle of `r1^T r2` in radians, in `[0, pi]` (docs/method.md, "Angles and
+/// rotations"): `||log(r1^T r2)||_F / sqrt(2)`.
 ///
 /// Computed as `atan2(sin, cos)` from the skew and trace parts of `r1^T r2`: `acos` of the
 /// trace alone would need a clamp for slightly non-orthonormal inputs and loses half the digits

@@ -1,9 +1,10 @@
-//! The viewpoint-aware synthesis network S (paper Sec. 4, supplementary Table 5, SPEC section 4).
+//! The viewpoint-aware synthesis network S (paper Sec. 4, supplementary Table 5; docs/method.md,
+//! "Networks").
 //!
 //! S renders an image from a viewpoint and a style code `z = (z3, z2)`: a learned constant 3D
 //! feature volume is styled by `z3` through AdaIN 3D blocks, rigidly rotated by the viewpoint's
-//! rotation (SPEC section 3), refined by unstyled 3D convs, projected to 2D by folding depth into
-//! channels, and decoded by AdaIN 2D blocks styled by `z2`.
+//! rotation (docs/method.md, "Angles and rotations"), refined by unstyled 3D convs, projected
+//! to 2D by folding depth into channels, and decoded by AdaIN 2D blocks styled by `z2`.
 //!
 //! ```text
 //! z3, z2 -> shared mapping MLP (PixelNorm, n x [linear, LReLU]) -> w3, w2

@@ -1,4 +1,5 @@
-//! The viewpoint and its encoding (paper Sec. 3 and eq. 2, SPEC section 2).
+//! The viewpoint and its encoding (paper Sec. 3 and eq. 2; docs/method.md, "Viewpoint
+//! representation and loss").
 //!
 //! Each Euler angle `phi` is predicted as a magnitude part, `ccss = (cos^2 phi, sin^2 phi)`
 //! (a 2-way log-softmax), and a sign part, one of four quadrant classes. This module holds the

@@ -1,8 +1,9 @@
-//! The viewpoint network V (paper Sec. 3, supplementary Table 4, SPEC section 4).
+//! The viewpoint network V (paper Sec. 3, supplementary Table 4; docs/method.md, "Networks").
 //!
 //! V is at once the viewpoint estimator and the discriminator of the synthesis network: a
 //! shared convolutional backbone feeds a real/fake score, a style code, and per angle a
-//! magnitude (`log cos^2, log sin^2`) and a sign-class head (SPEC section 2).
+//! magnitude (`log cos^2, log sin^2`) and a sign-class head (docs/method.md,
+//! "Viewpoint representation and loss").
 //!
 //! ```text
 //! 1x1 conv 3 -> stem

@@ -1,5 +1,5 @@
-//! `ssv-infer bench`: throughput of [`Predictor`] on V's inference graph (SPEC section 4's
-//! presets), with random weights on random images.
+//! `ssv-infer bench`: throughput of [`Predictor`] on V's inference graph (the presets of
+//! docs/method.md, "Networks"), with random weights on random images.
 //!
 //! What is timed: one [`Predictor::predict_tensor`] call per batch, i.e. V's forward pass plus
 //! decoding its heads into viewpoints. Image decoding and preprocessing are excluded (they

@@ -1,5 +1,5 @@
-//! `ssv-infer info`: what a checkpoint holds (its config, SPEC section 4; its calibration,
-//! SPEC section 6) and what V costs per image.
+//! `ssv-infer info`: what a checkpoint holds (its config, docs/method.md, "Networks"; its
+//! calibration, docs/method.md, "Evaluation") and what V costs per image.
 
 use std::fmt;
 

@@ -1,9 +1,9 @@
 //! # ssv-infer
 //!
-//! Viewpoint prediction with a trained SSV viewpoint network V (paper Sec. 3 and 5, SPEC
-//! sections 1, 2 and 4): decode any image, crop and resize it the way V was trained, run V's
+//! Viewpoint prediction with a trained SSV viewpoint network V (paper Sec. 3 and 5;
+//! docs/method.md): decode any image, crop and resize it the way V was trained, run V's
 //! batch-invariant inference graph, decode its heads into Euler angles and apply the
-//! checkpoint's calibration (SPEC section 6).
+//! checkpoint's calibration (docs/method.md, "Evaluation").
 //!
 //! ```no_run
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {

@@ -1,5 +1,6 @@
-//! Multiply-accumulate count of V's inference graph (supplementary Table 4, SPEC section 4),
-//! derived from the [`VConfig`] alone, independently of how `ssv_core` builds the network.
+//! Multiply-accumulate count of V's inference graph (supplementary Table 4; docs/method.md,
+//! "Networks"), derived from the [`VConfig`] alone, independently of how `ssv_core` builds the
+//! network.
 //!
 //! Every convolution and linear layer counts `outputs x inputs-per-output` MACs:
 //! `H_out * W_out * C_out * C_in * k * k` for a conv, `out * in` for a linear. Biases,
@@ -93,8 +94,9 @@ mod tests {
 
     #[test]
     fn presets_have_the_documented_cost() {
-        // SPEC section 4: V is about 20-35 GMACs, the upper end for the full graph (whose
-        // 128^2 block alone is 14.5); config.rs: small is about 0.24.
+        // V costs about 20-35 GMACs per image: the upper end is the full graph of supplementary
+        // Table 4 (whose 128^2 block alone is 14.5), the lower the released one
+        // (docs/method.md, "Networks"); config.rs: small is about 0.24.
         let paper = gmacs_per_image(&ModelConfig::paper(64).v);
         assert!((35.0..36.0).contains(&paper), "{paper}");
         // The released graph skips the 128^2 block: about 21 GMACs (candle-on-cpu notes).

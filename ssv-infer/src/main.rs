@@ -1,5 +1,5 @@
 //! `ssv-infer`: viewpoint prediction for image files and folders with a trained SSV viewpoint
-//! network (paper Sec. 3 and 5, SPEC sections 1, 2 and 6), checkpoint info, and a benchmark.
+//! network (paper Sec. 3 and 5; docs/method.md), checkpoint info, and a benchmark.
 //!
 //! A thin command line over the `ssv_infer` library: it parses arguments, schedules the work
 //! and reports. Exit status: 0 when every input was predicted, 1 when some input failed (it

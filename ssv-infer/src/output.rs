@@ -1,7 +1,8 @@
 //! The records `ssv-infer predict` writes, one per image: JSON lines or CSV (RFC 4180).
 //!
 //! The top-level angles are the calibrated viewpoint when the checkpoint has a calibration
-//! (SPEC section 6), else the raw one; `raw` is always V's own frame. Angles are in degrees.
+//! (docs/method.md, "Evaluation"), else the raw one; `raw` is always V's own frame. Angles are
+//! in degrees.
 
 use std::borrow::Cow;
 use std::io::{self, Write};

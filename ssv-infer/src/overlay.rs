@@ -1,12 +1,13 @@
 //! Pose overlays as in the paper's Figure 7: the three object axes drawn from the image's
 //! centre, x red, y green, z blue.
 //!
-//! Projection convention: axis `k` of the object is column `k` of `R(v)` (SPEC section 3),
-//! expressed in camera coordinates `x` right, `y` down, `z` away from the viewer, the order of
-//! S's volume (`x` over W, `y` over H, `z` over D, the camera looking along D). Orthographic
-//! projection drops `z`: the axis ends at `centre + L * (R[0][k], R[1][k])` pixels, with
-//! `L = 0.4 * min(width, height)`. So at `v = 0` x points right, y points down and z, pointing
-//! into the picture, is a dot. Axes are drawn farthest first, so nearer ones stay on top.
+//! Projection convention: axis `k` of the object is column `k` of `R(v)` (docs/method.md,
+//! "Angles and rotations"), expressed in camera coordinates `x` right, `y` down, `z` away from
+//! the viewer, the order of S's volume (`x` over W, `y` over H, `z` over D, the camera looking
+//! along D). Orthographic projection drops `z`: the axis ends at
+//! `centre + L * (R[0][k], R[1][k])` pixels, with `L = 0.4 * min(width, height)`. So at `v = 0`
+//! x points right, y points down and z, pointing into the picture, is a dot. Axes are drawn
+//! farthest first, so nearer ones stay on top.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};

@@ -1,5 +1,6 @@
 //! The predictor: V's inference graph on preprocessed images, its heads decoded into a
-//! viewpoint (SPEC section 2) and calibrated (SPEC section 6).
+//! viewpoint (docs/method.md, "Viewpoint representation and loss") and calibrated (docs/method.md,
+//! "Evaluation").
 
 use std::path::Path;
 

@@ -1,11 +1,11 @@
-//! Safe image decoding and V's input preprocessing (SPEC section 4: RGB at V's resolution,
-//! values in [-1, 1]).
+//! Safe image decoding and V's input preprocessing (docs/method.md, "Networks": RGB at V's
+//! resolution, values in [-1, 1]).
 //!
 //! Preprocessing, in order:
 //! 1. **Centre crop** to the largest square, `side = min(w, h)` at offset
 //!    `((w - side) / 2, (h - side) / 2)` (integer division: an odd margin leaves the extra
-//!    pixel on the right / bottom). V was trained on tightly cropped square images (SPEC
-//!    section 1); squashing a non-square image would distort the very geometry it estimates.
+//!    pixel on the right / bottom). V was trained on tightly cropped square images; squashing
+//!    a non-square image would distort the very geometry it estimates.
 //! 2. **RGB**: gray is replicated, 16-bit and float images are rounded to 8 bits, palettes and
 //!    CMYK JPEGs are expanded by the decoder, and **alpha is composited over black** (each colour
 //!    is multiplied by its opacity). Compositing before resizing keeps the arbitrary colours of

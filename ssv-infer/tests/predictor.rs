@@ -1,6 +1,6 @@
 //! The predictor library on a tiny random-weight V: angle decoding against an f64 reference
-//! of SPEC section 2, batch invariance and order, calibration, preprocessing, loading errors,
-//! and the many-files pipeline.
+//! of docs/method.md, "Viewpoint representation and loss", batch invariance and order, calibration,
+//! preprocessing, loading errors, and the many-files pipeline.
 
 use std::path::PathBuf;
 
@@ -32,7 +32,8 @@ fn noise(w: u32, h: u32, seed: u32) -> RgbImage {
     })
 }
 
-/// SPEC section 2 in f64: |cos| = sqrt(p0), |sin| = sqrt(p1), signs from the arg-max class.
+/// The decoding of docs/method.md, "Viewpoint representation and loss", in f64: |cos| = sqrt(p0),
+/// |sin| = sqrt(p1), signs from the arg-max class.
 fn reference_angle(head: &AngleOutputs) -> f64 {
     let p = head.log_ccss.map(|l| f64::from(l).exp());
     let class = (0..4)

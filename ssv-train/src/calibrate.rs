@@ -1,4 +1,4 @@
-//! Viewpoint calibration (paper Sec. 5 "Viewpoint calibration", SPEC section 6): V's
+//! Viewpoint calibration (paper Sec. 5 "Viewpoint calibration"; docs/method.md, "Evaluation"): V's
 //! self-supervised angles live in its own frame; a map fitted on a few labeled images (the paper:
 //! 100) takes them to a dataset's frame, and every reported number is after it.
 //!

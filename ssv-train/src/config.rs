@@ -1,5 +1,6 @@
-//! Training hyper-parameters (SPEC section 5, supplementary B), serialisable so a run's
-//! `config.json` says exactly how it was trained and `--config FILE` can change any of them.
+//! Training hyper-parameters (docs/method.md, "Losses"; supplementary B), serialisable so a
+//! run's `config.json` says exactly how it was trained and `--config FILE` can change any of
+//! them.
 
 use std::path::PathBuf;
 
@@ -15,7 +16,8 @@ pub struct TrainConfig {
     /// Real images per V step; the S step renders about as many (see [`Trainer`](crate::Trainer)).
     pub batch_size: usize,
     pub adam: AdamConfig,
-    /// Multiplies the learning rate of S's mapping MLP (SPEC section 4: 0.01x the rest).
+    /// Multiplies the learning rate of S's mapping MLP (docs/method.md, "Networks": 0.01x the
+    /// rest).
     pub mapping_lr_scale: f64,
     /// Multiplies the learning rate of all of S (on top of `mapping_lr_scale`), so that the
     /// two players learn at rates of their own (TTUR; Heusel et al. 2017). 1: one rate, the
@@ -350,7 +352,7 @@ impl AugmentConfig {
     }
 }
 
-/// Adam; the released code's betas (0, 0.99) and learning rate 5e-4 (SPEC section 5).
+/// Adam; the defaults are the released code's betas (0, 0.99) and learning rate 5e-4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AdamConfig {
@@ -371,7 +373,7 @@ impl Default for AdamConfig {
     }
 }
 
-/// Loss weights; defaults are the released face training's (SPEC section 5).
+/// Loss weights; defaults are the released face training's (docs/method.md, "Losses").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LossWeights {

@@ -13,12 +13,11 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::data::{rgb_to_chw, ImageFolder};
+use crate::data::ImageFolder;
 use crate::error::Result;
 use crate::samples::load_run;
 use crate::sampling::Synthetic;
@@ -87,22 +86,9 @@ pub fn critic_report(
     };
     let folder_scores = |dir: &Path, seed: u64| -> Result<Vec<f64>> {
         let folder = ImageFolder::open(dir, resolution)?;
-        let count = n.min(folder.len());
-        let mut chosen =
-            sample(&mut ChaCha8Rng::seed_from_u64(seed), folder.len(), count).into_vec();
-        chosen.sort_unstable();
-        let r = resolution as usize;
-        let mut scores = Vec::with_capacity(count);
-        for indices in chosen.chunks(batch) {
-            let mut values = vec![0f32; indices.len() * 3 * r * r];
-            for (&i, out) in indices.iter().zip(values.chunks_exact_mut(3 * r * r)) {
-                rgb_to_chw(&folder.load_or_next(i)?, out);
-            }
-            scores.extend(score(&Tensor::from_vec(
-                values,
-                (indices.len(), 3, r, r),
-                device,
-            )?)?);
+        let mut scores = Vec::with_capacity(n.min(folder.len()));
+        for images in folder.sampled_batches(n, seed, batch, device)? {
+            scores.extend(score(&images)?);
         }
         Ok(scores)
     };

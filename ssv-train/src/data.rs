@@ -1,8 +1,9 @@
 //! Image-folder dataset with prefetching loader.
 //!
-//! SSV trains from an unlabeled folder of images of one category (paper Section 4, SPEC
-//! section 5); each training step needs a batch of them at the networks' resolution and the same
-//! batch mirrored (the flip-consistency and symmetry terms compare the two).
+//! SSV trains from an unlabeled folder of images of one category (paper Section 4;
+//! docs/method.md, "Losses"); each training step needs a batch of them at the networks'
+//! resolution and the same batch mirrored (the flip-consistency and symmetry terms compare the
+//! two).
 //!
 //! * [`ImageFolder`] lists the images once, with a cheap header check so that obvious non-images
 //!   are dropped before training starts rather than mid-run.
@@ -176,6 +177,34 @@ impl ImageFolder {
         &self.dir
     }
 
+    /// `n` of the images (all if there are fewer) chosen at random by stream `seed`, in the
+    /// folder's order, as CHW batches of at most `batch`: the scoring commands (`kid`, `critic`)
+    /// draw the same images for a seed on every machine.
+    pub fn sampled_batches(
+        &self,
+        n: usize,
+        seed: u64,
+        batch: usize,
+        device: &Device,
+    ) -> crate::error::Result<Vec<Tensor>> {
+        let count = n.min(self.len());
+        let mut chosen =
+            rand::seq::index::sample(&mut ChaCha8Rng::seed_from_u64(seed), self.len(), count)
+                .into_vec();
+        chosen.sort_unstable();
+        let r = self.resolution as usize;
+        chosen
+            .chunks(batch)
+            .map(|indices| {
+                let mut values = vec![0f32; indices.len() * 3 * r * r];
+                for (&i, out) in indices.iter().zip(values.chunks_exact_mut(3 * r * r)) {
+                    rgb_to_chw(&self.load_or_next(i)?, out);
+                }
+                Ok(Tensor::from_vec(values, (indices.len(), 3, r, r), device)?)
+            })
+            .collect()
+    }
+
     /// Decodes and prepares image `index`, or, if it fails, the next one that decodes (wrapping).
     ///
     /// A file that fails is warned about once, counted and remembered, so later batches skip it
@@ -284,7 +313,7 @@ impl Batch {
 }
 
 /// Writes `image` into `out` as CHW f32 values `x / 127.5 - 1` (0 -> -1, 255 -> 1 exactly), the
-/// scaling V and S expect (SPEC section 4).
+/// scaling V and S expect (docs/method.md, "Networks").
 ///
 /// Panics if `out.len()` is not `3 * width * height`.
 pub fn rgb_to_chw(image: &RgbImage, out: &mut [f32]) {

@@ -1,5 +1,6 @@
-//! Evaluation on a labeled folder (paper Sec. 5, SPEC section 6): the calibrated viewpoints of
-//! every labeled image the calibration was not fitted on, scored with [`crate::metrics`].
+//! Evaluation on a labeled folder (paper Sec. 5; docs/method.md, "Evaluation"): the calibrated
+//! viewpoints of every labeled image the calibration was not fitted on, scored with
+//! [`crate::metrics`].
 
 use std::collections::HashSet;
 

@@ -24,7 +24,7 @@ use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::data::{rgb_to_chw, ImageFolder};
+use crate::data::ImageFolder;
 use crate::perceptual::{Perceptual, RandomConv};
 use crate::samples::load_run;
 use crate::sampling::Synthetic;
@@ -176,20 +176,11 @@ pub fn folder_features(
     seed: u64,
     device: &Device,
 ) -> crate::error::Result<Tensor> {
-    let folder = ImageFolder::open(dir, resolution)?;
-    let count = n.min(folder.len());
-    let mut chosen = sample(&mut ChaCha8Rng::seed_from_u64(seed), folder.len(), count).into_vec();
-    chosen.sort_unstable();
-    let r = resolution as usize;
-    let mut parts = Vec::new();
-    for indices in chosen.chunks(BATCH) {
-        let mut values = vec![0f32; indices.len() * 3 * r * r];
-        for (&i, out) in indices.iter().zip(values.chunks_exact_mut(3 * r * r)) {
-            rgb_to_chw(&folder.load_or_next(i)?, out);
-        }
-        let images = Tensor::from_vec(values, (indices.len(), 3, r, r), device)?;
-        parts.push(features.features(&images)?);
-    }
+    let batches = ImageFolder::open(dir, resolution)?.sampled_batches(n, seed, BATCH, device)?;
+    let parts = batches
+        .iter()
+        .map(|images| features.features(images))
+        .collect::<Result<Vec<_>>>()?;
     Ok(Tensor::cat(&parts, 0)?)
 }
 

@@ -1,5 +1,5 @@
 //! Labeled folders: images with ground-truth viewpoints, for calibration and evaluation (paper
-//! Sec. 5, SPEC section 6).
+//! Sec. 5; docs/method.md, "Evaluation").
 //!
 //! A labeled folder `DIR` holds `DIR/labels.csv` beside its images:
 //!

@@ -1,4 +1,5 @@
-//! The SSV losses, one function per term, named as in the paper (Sec. 3-4, SPEC section 5).
+//! The SSV losses, one function per term, named as in the paper (Sec. 3-4; docs/method.md,
+//! "Losses").
 //!
 //! V step: [`l_dis`] (WGAN with drift and gradient penalty) or [`l_dis_logistic`] with
 //! [`r1_penalty`], [`l_sv`], [`l_imc`], [`l_sym`]. S step: [`l_adv`] or [`l_adv_logistic`],

@@ -13,6 +13,7 @@ use candle_core::Device;
 use clap::builder::PossibleValuesParser;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use ssv_core::checkpoint::Checkpoint;
 use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
 use ssv_infer::error::error_chain;
@@ -52,8 +53,12 @@ enum Command {
         /// Image folder (searched recursively: jpg, png, webp, bmp)
         #[arg(long)]
         data: PathBuf,
+        /// Network sizes (`ssv-train presets` lists them); default: those of the --init or
+        /// resumed checkpoint, else small
+        #[arg(long, value_parser = PossibleValuesParser::new(PRESETS))]
+        preset: Option<String>,
         #[command(flatten)]
-        net: NetArgs,
+        device: DeviceArg,
         /// Run folder: checkpoints, metrics, pictures
         #[arg(long)]
         out: PathBuf,
@@ -92,6 +97,15 @@ enum Command {
         /// overriding the recipe's values
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Write a refinable model: a run checkpoint's V, S and S's moving average without the
+    /// optimiser state, for `train --init` on a new collection
+    Strip {
+        /// A run checkpoint (RUN/ckpt-STEP.safetensors)
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Train V directly on a labeled folder (the reproduction's supervised upper bound)
     Supervise {
@@ -575,6 +589,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Strip { model, out } => {
+            let ckpt = Checkpoint::load(&model, &Device::Cpu)?;
+            let refinable = ssv_train::refinable::refinable_model(&ckpt)
+                .with_context(|| format!("{}", model.display()))?;
+            refinable.save(&out)?;
+            eprintln!(
+                "{}: V, S and S's moving average ({} tensors) of {}",
+                out.display(),
+                refinable.tensors.len(),
+                model.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Synth {
             category,
             n,
@@ -643,7 +670,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Train {
             data,
-            net,
+            preset: preset_name,
+            device,
             out,
             steps,
             minutes,
@@ -695,7 +723,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let options = TrainOptions {
                 data,
                 out,
-                model: net.model()?,
+                model: preset_name.as_deref().map(preset).transpose()?,
                 config: train_config,
                 steps,
                 minutes,
@@ -712,7 +740,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 },
                 progress: std::io::stderr().is_terminal(),
             };
-            let summary = session::train(&options, &net.device.open()?, &stop)?;
+            let summary = session::train(&options, &device.open()?, &stop)?;
             let ckpt = summary
                 .checkpoint
                 .as_ref()

@@ -1,6 +1,6 @@
-//! The evaluation metrics of the paper (Sec. 5, SPEC section 6): per-angle mean absolute error
-//! and its mean over the angles (faces, BIWI), the median geodesic error and Acc@pi/6 (objects,
-//! Pascal3D+). All in degrees.
+//! The evaluation metrics of the paper (Sec. 5; docs/method.md, "Evaluation"): per-angle mean
+//! absolute error and its mean over the angles (faces, BIWI), the median geodesic error and
+//! Acc@pi/6 (objects, Pascal3D+). All in degrees.
 
 use serde::{Deserialize, Serialize};
 use ssv_core::rotation::geodesic_distance_viewpoints;
@@ -36,7 +36,8 @@ pub fn angle_error_deg(a_deg: f64, b_deg: f64) -> f64 {
     d.min(360.0 - d)
 }
 
-/// The geodesic distance (SPEC section 3) between two viewpoints, in degrees.
+/// The geodesic distance (docs/method.md, "Angles and rotations") between two viewpoints, in
+/// degrees.
 pub fn geodesic_error_deg(predicted: &Viewpoint, truth: &Viewpoint) -> f64 {
     geodesic_distance_viewpoints(predicted, truth).to_degrees()
 }

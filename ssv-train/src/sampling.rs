@@ -54,7 +54,7 @@ pub fn viewpoints(rng: &mut impl Rng, n: usize, range: &ViewpointRange) -> Vec<V
         .collect()
 }
 
-/// (n, dim) style codes, each entry uniform in [-1, 1] (SPEC section 4).
+/// (n, dim) style codes, each entry uniform in [-1, 1] (docs/method.md, "Networks").
 pub fn styles(rng: &mut impl Rng, n: usize, dim: usize, device: &Device) -> Result<Tensor> {
     let values: Vec<f32> = (0..n * dim)
         .map(|_| rng.random_range(-1.0f32..=1.0))

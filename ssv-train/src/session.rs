@@ -17,7 +17,7 @@ use crate::data::{ImageFolder, Loader};
 use crate::error::{Result, TrainError};
 use crate::run::Run;
 use crate::sampling::{self, Purpose, Synthetic};
-use crate::trainer::{saved_config, Trainer};
+use crate::trainer::{check_refinable, saved_config, Trainer};
 use crate::visuals;
 
 /// What `ssv-train train` was asked to do.
@@ -25,7 +25,9 @@ use crate::visuals;
 pub struct TrainOptions {
     pub data: PathBuf,
     pub out: PathBuf,
-    pub model: ModelConfig,
+    /// The networks' sizes; `None` takes them from the resumed or `--init` checkpoint, and a
+    /// new run from scratch gets `small`.
+    pub model: Option<ModelConfig>,
     pub config: TrainConfig,
     /// Total steps of the run (a resumed run does the remainder).
     pub steps: Option<u64>,
@@ -99,12 +101,16 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
     };
     let mut trainer = match &resumed {
         Some((ckpt, path)) => {
-            if ckpt.config.v != options.model.v || ckpt.config.s != options.model.s {
+            if let Some(model) = options
+                .model
+                .as_ref()
+                .filter(|m| ckpt.config.v != m.v || ckpt.config.s != m.s)
+            {
                 return Err(TrainError::Run {
                     path: path.clone(),
                     reason: format!(
                         "was trained with preset {}, not the requested {}",
-                        ckpt.config.preset, options.model.preset
+                        ckpt.config.preset, model.preset
                     ),
                 });
             }
@@ -134,15 +140,23 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
             trainer
         }
         None => {
-            let mut trainer = Trainer::new(
-                options.model.clone(),
-                options.config.clone(),
-                options.seed,
-                device,
-            )?;
-            if let Some(init) = &options.init {
-                trainer.init_from(&Checkpoint::load(init, device)?)?;
-                eprintln!("initialised from {}", init.display());
+            let init = match &options.init {
+                Some(path) => {
+                    let ckpt = Checkpoint::load(path, device)?;
+                    check_refinable(&ckpt).map_err(|e| at(path, e))?;
+                    Some((ckpt, path))
+                }
+                None => None,
+            };
+            let model = match (&options.model, &init) {
+                (Some(model), _) => model.clone(),
+                (None, Some((ckpt, _))) => ckpt.config.clone(),
+                (None, None) => ModelConfig::small(),
+            };
+            let mut trainer = Trainer::new(model, options.config.clone(), options.seed, device)?;
+            if let Some((ckpt, path)) = &init {
+                trainer.init_from(ckpt).map_err(|e| at(path, e))?;
+                eprintln!("initialised from {}", path.display());
             }
             trainer
         }
@@ -306,4 +320,15 @@ pub fn write_visuals(run: &Run, trainer: &Trainer) -> Result<()> {
         SWEEP_FRAMES,
     )?;
     Ok(())
+}
+
+/// A config error about a file given on the command line, with the file's name.
+fn at(path: &std::path::Path, e: TrainError) -> TrainError {
+    match e {
+        TrainError::Config(reason) => TrainError::Run {
+            path: path.to_path_buf(),
+            reason,
+        },
+        e => e,
+    }
 }

@@ -1,6 +1,7 @@
 //! The supervised upper bound of the reproduction (paper Section 5, Table 1's comparison with
-//! supervised methods): V trained directly on labeled images with the viewpoint loss of SPEC
-//! section 2 (eq. 2), the same network and the same wall-time budget as an SSV run.
+//! supervised methods): V trained directly on labeled images with the viewpoint loss (eq. 2;
+//! docs/method.md, "Viewpoint representation and loss"), the same network and the same
+//! wall-time budget as an SSV run.
 //!
 //! The labeled images are decoded once into memory (the reproduction's collections are a few
 //! hundred MB at 32-64 px), each batch is drawn with replacement from a ChaCha8 stream of

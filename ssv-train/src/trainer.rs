@@ -238,10 +238,12 @@ impl Trainer {
         Ok(trainer)
     }
 
-    /// Starts a new run from another run's (or a V-only) checkpoint's weights (the paper's
-    /// refinement on a new collection): fresh optimisers, step 0. Parts the checkpoint lacks
-    /// keep their fresh initialisation; a missing moving average starts as a copy of S.
+    /// Starts a new run from another run's weights (the paper's refinement on a new
+    /// collection): fresh optimisers, step 0. The checkpoint must hold V and S, since an
+    /// untrained S would restart the adversarial game against a trained V and can wreck it; a
+    /// missing moving average of S starts as a copy of S.
     pub fn init_from(&mut self, checkpoint: &Checkpoint) -> Result<()> {
+        check_refinable(checkpoint)?;
         if checkpoint.config.v != self.model.v
             || checkpoint
                 .config
@@ -258,12 +260,7 @@ impl Trainer {
     }
 
     fn load_weights(&mut self, checkpoint: &Checkpoint, require_all: bool) -> Result<()> {
-        let has = |part: &str| {
-            checkpoint
-                .tensors
-                .keys()
-                .any(|k| k.starts_with(&format!("{part}.")))
-        };
+        let has = |part| holds(checkpoint, part);
         for (vars, part) in [
             (&self.v_vars, prefix::V),
             (&self.s_vars, prefix::S),
@@ -641,6 +638,31 @@ fn reseed_normal_weights(vars: &VarMap, rng: &mut impl rand::Rng) -> Result<()> 
         var.set(&Tensor::from_vec(values, var.shape(), var.device())?)?;
     }
     Ok(())
+}
+
+/// Whether a checkpoint can start a refinement ([`Trainer::init_from`]): it must hold S as well
+/// as V, since an untrained S would restart the adversarial game against a trained V.
+pub fn check_refinable(checkpoint: &Checkpoint) -> Result<()> {
+    let has = |part| holds(checkpoint, part);
+    if has(prefix::V) && has(prefix::S) {
+        return Ok(());
+    }
+    Err(TrainError::Config(format!(
+        "--init needs V and S, and this file holds {}: a V-only export such as \
+         v-latest.safetensors cannot be refined; start from a training checkpoint \
+         (ckpt-STEP.safetensors) or a refinable model (V and S)",
+        match (has(prefix::V), has(prefix::S)) {
+            (true, _) => "V only",
+            (false, true) => "S only",
+            (false, false) => "neither",
+        }
+    )))
+}
+
+/// Whether a checkpoint holds tensors of a part (`v`, `s`, `s_ema`).
+fn holds(checkpoint: &Checkpoint, part: &str) -> bool {
+    let start = format!("{part}.");
+    checkpoint.tensors.keys().any(|k| k.starts_with(&start))
 }
 
 /// `to.{name} = from.{name}` for every variable of `from` (prefix `from_part` replaced).

@@ -299,6 +299,42 @@ fn init_copies_weights_into_a_fresh_run() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("other network sizes"), "{err}");
+    // A V-only export has no S to continue the game with.
+    let err = b
+        .init_from(&a.viewpoint_checkpoint())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("V only"), "{err}");
+}
+
+/// A refinable model keeps the networks and drops the optimiser state: a run initialised from
+/// it has the weights a run initialised from the full checkpoint has.
+#[test]
+fn a_refinable_model_initialises_as_its_checkpoint_does() {
+    let mut a = Trainer::new(ModelConfig::tiny(), config(), 2, &CPU).unwrap();
+    run(&mut a, 0..2);
+    let full = a.checkpoint().unwrap();
+    let model = ssv_train::refinable::refinable_model(&full).unwrap();
+    assert!(model.tensors.len() < full.tensors.len());
+    assert!(model
+        .tensors
+        .keys()
+        .all(|k| ["v.", "s.", "s_ema."].iter().any(|p| k.starts_with(p))));
+    assert!(model.tensors.keys().any(|k| k.starts_with("s_ema.")));
+    assert!(!model
+        .extra_metadata
+        .contains_key(ssv_train::trainer::keys::STATE));
+    let (mut from_full, mut from_model) = (
+        Trainer::new(ModelConfig::tiny(), config(), 9, &CPU).unwrap(),
+        Trainer::new(ModelConfig::tiny(), config(), 9, &CPU).unwrap(),
+    );
+    from_full.init_from(&full).unwrap();
+    from_model.init_from(&model).unwrap();
+    assert_eq!(v_tensors(&from_full), v_tensors(&from_model));
+    assert_eq!(s_tensors(&from_full), s_tensors(&from_model));
+    assert_eq!(s_tensors(&from_model), s_tensors(&a));
+    // A V-only file is not refinable.
+    assert!(ssv_train::refinable::refinable_model(&a.viewpoint_checkpoint()).is_err());
 }
 
 #[test]

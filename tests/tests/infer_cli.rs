@@ -354,7 +354,8 @@ fn csv_has_a_header_and_the_same_values_as_json() {
     assert_eq!(stderr(&out).lines().count(), 1);
 }
 
-/// SPEC section 2 in f64, from the printed head outputs.
+/// The decoding of docs/method.md, "Viewpoint representation and loss", in f64, from the
+/// printed head outputs.
 fn decode(head: &Value) -> f64 {
     let l: Vec<f64> = head["log_ccss"]
         .as_array()

@@ -263,6 +263,134 @@ fn train_resume_and_infer() {
         .all(|l| l["azimuth_deg"].as_f64().is_some_and(f64::is_finite)));
 }
 
+/// The paper's refinement: a trained run continues on a second collection with `--init`, its
+/// sizes taken from the checkpoint; a V-only file, which has no S to continue the game with, is
+/// refused.
+#[test]
+fn refine_on_a_second_collection() {
+    let tmp = tempfile::tempdir().unwrap();
+    let discs = tmp.path().join("discs");
+    image_folder(&discs);
+    let a = tmp.path().join("a");
+    let out = train(&discs, &a, &["--steps", "3"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let heads = tmp.path().join("heads");
+    let out = ssv_train(&[
+        "synth",
+        "--category",
+        "head",
+        "--n",
+        "12",
+        "--size",
+        "40",
+        "--seed",
+        "5",
+        "--out",
+        heads.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let images = heads.join("images");
+    let refine = |init: &Path, out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--init",
+            init.to_str().unwrap(),
+            "--data",
+            images.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "3",
+            "--batch-size",
+            "4",
+            "--checkpoint-every",
+            "3",
+            "--visuals-every",
+            "3",
+        ];
+        args.extend_from_slice(extra);
+        ssv_train(&args)
+    };
+
+    let v_only = a.join("v-latest.safetensors");
+    let out = refine(&v_only, &tmp.path().join("r0"), &[]);
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(
+        message.contains("v-latest.safetensors") && message.contains("V only"),
+        "{message}"
+    );
+    assert!(!tmp.path().join("r0/ckpt-3.safetensors").exists());
+    let out = refine(
+        &a.join("ckpt-3.safetensors"),
+        &tmp.path().join("r1"),
+        &["--preset", "small"],
+    );
+    assert!(!out.status.success());
+    let message = stderr(&out);
+    assert!(
+        message.contains("ckpt-3.safetensors") && message.contains("other network sizes"),
+        "{message}"
+    );
+
+    // The shipped form: the checkpoint without its optimiser state.
+    let model = tmp.path().join("refinable.safetensors");
+    let strip = |from: &Path| {
+        ssv_train(&[
+            "strip",
+            "--model",
+            from.to_str().unwrap(),
+            "--out",
+            model.to_str().unwrap(),
+        ])
+    };
+    let out = strip(&v_only);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("v-latest.safetensors"),
+        "{}",
+        stderr(&out)
+    );
+    let out = strip(&a.join("ckpt-3.safetensors"));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let size = |p: &Path| std::fs::metadata(p).unwrap().len();
+    assert!(size(&model) < size(&a.join("ckpt-3.safetensors")));
+
+    let r = tmp.path().join("r");
+    let out = refine(&model, &r, &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let config: Value =
+        serde_json::from_str(&std::fs::read_to_string(r.join("config.json")).unwrap()).unwrap();
+    assert_eq!(
+        config["model"]["preset"], "tiny",
+        "sizes from the checkpoint"
+    );
+    let metrics = losses(&r);
+    assert_eq!(metrics.len(), 3);
+    assert_eq!(metrics[0]["step"], 0, "a refinement starts at step 0");
+    for m in &metrics {
+        for key in ["loss_v", "loss_s", "L_adv", "L_imc"] {
+            let v = m[key].as_f64().unwrap();
+            assert!(v.is_finite(), "{key} = {v}");
+        }
+    }
+    let infer = Command::new(common::binary("ssv-infer"))
+        .args(["predict", "--model"])
+        .arg(r.join("v-latest.safetensors"))
+        .arg(&images)
+        .output()
+        .unwrap();
+    assert!(infer.status.success(), "{}", stderr(&infer));
+    let lines: Vec<Value> = String::from_utf8_lossy(&infer.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 12);
+    assert!(lines
+        .iter()
+        .all(|l| l["azimuth_deg"].as_f64().is_some_and(f64::is_finite)));
+}
+
 #[test]
 fn bad_inputs_get_clear_errors() {
     let tmp = tempfile::tempdir().unwrap();

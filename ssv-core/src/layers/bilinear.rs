@@ -1,5 +1,5 @@
-//! Bilinear x2 upsampling and x0.5 downsampling of 2D maps, align_corners = false (SPEC
-//! section 4: S's 2D blocks upsample, V's blocks downsample).
+//! Bilinear x2 upsampling and x0.5 downsampling of 2D maps, align_corners = false
+//! (docs/method.md, "Networks": S's 2D blocks upsample, V's blocks downsample).
 //!
 //! Both are separable linear maps: a sparse 1D resampling matrix applied along H and along W.
 //! On the CPU they run as one custom op whose backward is the same op with the transposed

@@ -1,5 +1,5 @@
-//! Stride-1 2D convolution and the equalized-learning-rate conv layer (SPEC section 4; the
-//! convolutions of supplementary Tables 4 and 5).
+//! Stride-1 2D convolution and the equalized-learning-rate conv layer (docs/method.md,
+//! "Networks"; the convolutions of supplementary Tables 4 and 5).
 //!
 //! On the CPU (f32, f64) the convolution runs at GEMM speed in one of two layouts:
 //! - implicit (large images): the input is zero-padded once, and for each kernel tap (i, j) the

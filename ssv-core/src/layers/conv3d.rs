@@ -1,5 +1,5 @@
 //! 3D convolution (stride 1) and its equalized-learning-rate layer, for S's volume blocks
-//! (SPEC section 4, supplementary Table 5).
+//! (supplementary Table 5; docs/method.md, "Networks").
 //!
 //! candle has no conv3d. A kd-deep 3D kernel sees, at output depth z, the input slices
 //! z..z+kd; stacking those slices along the channel axis turns the 3D convolution into one 2D

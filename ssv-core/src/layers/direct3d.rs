@@ -1,5 +1,6 @@
-//! S's 3D convolutions (stride 1, cubic kernel, SPEC section 4) on conv2d's direct AVX-512
-//! kernels, for f32 on the CPU: [`super::conv3d`] routes here when [`supports`] says so.
+//! S's 3D convolutions (stride 1, cubic kernel; docs/method.md, "Networks") on conv2d's
+//! direct AVX-512 kernels, for f32 on the CPU: [`super::conv3d`] routes here when
+//! [`supports`] says so.
 //!
 //! In a zero-padded (Cin, Dp, Hp, Wp) volume, output (z, y, x) reads tap (ci, dz, dy, dx) at
 //! `z Hp Wp + y Wp + x + ((ci Dp + dz) Hp + dy) Wp + dx`: a per-tap offset plus a base on the

@@ -1,5 +1,5 @@
-//! Fused CPU kernels for the `instance norm -> leaky ReLU` pairs of V (SPEC section 4,
-//! supplementary Table 4) and its inference blocks `conv3x3 -> instance norm -> leaky ReLU`.
+//! Fused CPU kernels for the `instance norm -> leaky ReLU` pairs of V (supplementary Table 4;
+//! docs/method.md, "Networks") and its inference blocks `conv3x3 -> instance norm -> leaky ReLU`.
 //! Other devices and dtypes fall back to the composed ops.
 //!
 //! The pair is differentiable. Its backward is one fused kernel too, whose result is not

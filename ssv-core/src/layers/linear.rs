@@ -1,5 +1,5 @@
-//! Fully connected layer with equalized learning rate (SPEC section 4: V's heads, S's mapping
-//! network and AdaIN style maps).
+//! Fully connected layer with equalized learning rate (docs/method.md, "Networks": V's heads,
+//! S's mapping network and AdaIN style maps).
 
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};

@@ -1,5 +1,5 @@
-//! Normalisations: instance norm, AdaIN, PixelNorm, minibatch stddev (SPEC section 4;
-//! supplementary Tables 4 and 5).
+//! Normalisations: instance norm, AdaIN, PixelNorm, minibatch stddev (docs/method.md,
+//! "Networks"; supplementary Tables 4 and 5).
 //!
 //! All are compositions of differentiable candle ops, so they can be differentiated twice
 //! (instance norm and minibatch stddev sit inside V, under the WGAN-GP double backward).

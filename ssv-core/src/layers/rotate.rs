@@ -1,5 +1,6 @@
-//! Differentiable rigid rotation of S's 16^3 feature volume (SPEC section 3, step 2 of
-//! section 4): PyTorch `affine_grid(theta = [R | 0], size, align_corners=False)` followed by
+//! Differentiable rigid rotation of S's 16^3 feature volume, between its styled 3D blocks and
+//! its unstyled 3D convs (docs/method.md, "Angles and rotations"): PyTorch
+//! `affine_grid(theta = [R | 0], size, align_corners=False)` followed by
 //! `grid_sample(mode="bilinear", padding_mode="zeros", align_corners=False)`.
 //!
 //! Convention. Output voxel (d, h, w) of a (D, H, W) volume sits at the normalized coordinates
@@ -449,7 +450,7 @@ mod tests {
         std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
     }
 
-    /// SPEC section 3: R_az(a) R_el(e) R_ct(t).
+    /// R_az(a) R_el(e) R_ct(t) (docs/method.md, "Angles and rotations").
     fn rotation(a: f64, e: f64, t: f64) -> [[f64; 3]; 3] {
         let (ca, sa, ce, se, ct, st) = (a.cos(), a.sin(), e.cos(), e.sin(), t.cos(), t.sin());
         let az = [[ca, 0., sa], [0., 1., 0.], [-sa, 0., ca]];

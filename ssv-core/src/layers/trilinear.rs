@@ -1,5 +1,5 @@
-//! Trilinear x2 upsampling of 3D volumes, between the styled 3D blocks of S (SPEC section 4,
-//! supplementary Table 5): PyTorch `F.interpolate(scale_factor=2, mode="trilinear",
+//! Trilinear x2 upsampling of 3D volumes, between the styled 3D blocks of S (supplementary
+//! Table 5; docs/method.md, "Networks"): PyTorch `F.interpolate(scale_factor=2, mode="trilinear",
 //! align_corners=False)`.
 //!
 //! With align_corners = false, output index i reads the source position (i + 0.5) / 2 - 0.5,

@@ -1,5 +1,6 @@
-//! Winograd F(2x2, 3x3) convolution for V's inference graph (SPEC section 4: the 3x3, padding 1
-//! convolutions of supplementary Table 4, which hold nearly all of V's multiply-adds).
+//! Winograd F(2x2, 3x3) convolution for V's inference graph (docs/method.md, "Networks": the
+//! 3x3, padding 1 convolutions of supplementary Table 4, which hold nearly all of V's
+//! multiply-adds).
 //!
 //! Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks" (CVPR 2016): a 2x2 tile
 //! of a 3x3 correlation is `A^T [(G g G^T) ⊙ (B^T d B)] A` over the 4x4 input tile `d` around

@@ -6,7 +6,7 @@
 //! category's range, tightly cropped: the frame is a fixed canonical size per category, so the
 //! object fills most of it at every viewpoint.
 //!
-//! # Angle convention (SPEC section 3)
+//! # Angle convention (docs/method.md, "Angles and rotations")
 //! S renders its canonical volume so that the output voxel at normalized `q = (x, y, z)` (x
 //! over the image width left to right, y over its height *top to bottom*, z the depth the
 //! camera looks along) samples the volume at `R q`, `R = R_az(a) R_el(e) R_ct(t)`

@@ -2,11 +2,11 @@
 //! ambient + Blinn-Phong highlights (Schlick's cheap power) with interpolated normals, anti-aliasing by supersampling and
 //! a box filter.
 //!
-//! Camera space is the space of S's output volume (SPEC section 3): a canonical point `p` lies
-//! at `q = R^T p` with `R = R_az(a) R_el(e) R_ct(t)`; `q.x` runs over the image width left to
-//! right, `q.y` over its height top to bottom, both in [-1, 1] across the frame (after the
-//! crop's scale and shift), and `q.z` is depth: the camera sits at `z = -inf` looking towards
-//! `+z`, so the nearest surface has the smallest `z`.
+//! Camera space is the space of S's output volume (docs/method.md, "Angles and rotations"): a
+//! canonical point `p` lies at `q = R^T p` with `R = R_az(a) R_el(e) R_ct(t)`; `q.x` runs over
+//! the image width left to right, `q.y` over its height top to bottom, both in [-1, 1] across
+//! the frame (after the crop's scale and shift), and `q.z` is depth: the camera sits at
+//! `z = -inf` looking towards `+z`, so the nearest surface has the smallest `z`.
 
 use image::RgbImage;
 use nalgebra::{Matrix3, Vector2};
