@@ -1,6 +1,7 @@
 //! The README's first command: `ssv-infer predict` with the bundled model on the bundled
 //! samples, from the repository as cloned. Every sample (those `labels.csv` beside them lists,
-//! with the renderer's ground truth) must get finite, calibrated angles and an overlay.
+//! with the renderer's ground truth) must get finite, calibrated angles and an overlay. The
+//! refinable model beside it is the same V with its S, for `ssv-train train --init`.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -16,6 +17,25 @@ fn repo() -> PathBuf {
 
 const MODEL: &str = "ssv-infer/assets/heads-mini.safetensors";
 const SAMPLES: &str = "ssv-infer/assets/samples";
+const REFINABLE: &str = "ssv-infer/assets/heads-mini-refinable.safetensors";
+
+#[test]
+fn the_refinable_model_is_the_bundled_v_with_its_s() {
+    let load = |p: &str| ssv_core::Checkpoint::load(repo().join(p), &candle_core::Device::Cpu);
+    let (v, refinable) = (load(MODEL).unwrap(), load(REFINABLE).unwrap());
+    assert_eq!(v.config, refinable.config);
+    let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for (name, t) in &v.tensors {
+        assert_eq!(values(t), values(&refinable.tensors[name]), "{name}");
+    }
+    for part in ["s.", "s_ema."] {
+        assert!(
+            refinable.tensors.keys().any(|k| k.starts_with(part)),
+            "{part}"
+        );
+    }
+    assert!(!refinable.tensors.keys().any(|k| k.starts_with("train.")));
+}
 
 #[test]
 fn the_readme_opens_with_the_bundled_model_command() {
