@@ -21,8 +21,11 @@ const REFINABLE: &str = "ssv-infer/assets/heads-mini-refinable.safetensors";
 
 #[test]
 fn the_refinable_model_is_the_bundled_v_with_its_s() {
-    let load = |p: &str| ssv_core::Checkpoint::load(repo().join(p), &candle_core::Device::Cpu);
-    let (v, refinable) = (load(MODEL).unwrap(), load(REFINABLE).unwrap());
+    let load = |p: &str| {
+        ssv_core::Checkpoint::load(repo().join(p), &candle_core::Device::Cpu)
+            .unwrap_or_else(|e| panic!("{p}: {e}"))
+    };
+    let (v, refinable) = (load(MODEL), load(REFINABLE));
     assert_eq!(v.config, refinable.config);
     let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     for (name, t) in &v.tensors {
