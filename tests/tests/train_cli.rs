@@ -246,21 +246,7 @@ fn train_resume_and_infer() {
     assert!(!d.join("ckpt-7.safetensors").exists());
 
     // The exported V runs in ssv-infer (exit 1: the broken file is reported, the rest go on).
-    let infer = Command::new(common::binary("ssv-infer"))
-        .args(["predict", "--recursive", "--model"])
-        .arg(a.join("v-latest.safetensors"))
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert_eq!(infer.status.code(), Some(1), "{}", stderr(&infer));
-    let lines: Vec<Value> = String::from_utf8_lossy(&infer.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(lines.len(), 16);
-    assert!(lines
-        .iter()
-        .all(|l| l["azimuth_deg"].as_f64().is_some_and(f64::is_finite)));
+    predicts_finite_angles(&a.join("v-latest.safetensors"), &data, true, Some(1), 16);
 }
 
 /// The paper's refinement: a trained run continues on a second collection with `--init`, its
@@ -374,18 +360,29 @@ fn refine_on_a_second_collection() {
             assert!(v.is_finite(), "{key} = {v}");
         }
     }
+    predicts_finite_angles(&r.join("v-latest.safetensors"), &images, false, Some(0), 12);
+}
+
+/// `ssv-infer predict` with `model` on `dir` exits with `code` and prints `n` lines, each with a
+/// finite azimuth.
+fn predicts_finite_angles(model: &Path, dir: &Path, recursive: bool, code: Option<i32>, n: usize) {
+    let mut args = vec!["predict"];
+    if recursive {
+        args.push("--recursive");
+    }
     let infer = Command::new(common::binary("ssv-infer"))
-        .args(["predict", "--model"])
-        .arg(r.join("v-latest.safetensors"))
-        .arg(&images)
+        .args(args)
+        .arg("--model")
+        .arg(model)
+        .arg(dir)
         .output()
         .unwrap();
-    assert!(infer.status.success(), "{}", stderr(&infer));
+    assert_eq!(infer.status.code(), code, "{}", stderr(&infer));
     let lines: Vec<Value> = String::from_utf8_lossy(&infer.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(lines.len(), 12);
+    assert_eq!(lines.len(), n);
     assert!(lines
         .iter()
         .all(|l| l["azimuth_deg"].as_f64().is_some_and(f64::is_finite)));
