@@ -274,6 +274,9 @@ enum Command {
         /// head or car
         #[arg(long)]
         category: ssv_train::synth::Category,
+        /// a (the default) or b: another head renderer, a second domain (docs/synthetic-data.md)
+        #[arg(long, default_value = "a")]
+        domain: ssv_train::synth::Domain,
         /// Number of images
         #[arg(long)]
         n: usize,
@@ -604,6 +607,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Synth {
             category,
+            domain,
             n,
             size,
             seed,
@@ -613,6 +617,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let progress = std::io::stderr().is_terminal();
             let options = ssv_train::synth::SynthOptions {
                 category,
+                domain,
                 n,
                 size,
                 seed,

@@ -1,6 +1,6 @@
 //! The synthetic collections (`ssv_train::synth`, `ssv-train synth`): mirror symmetry of the
-//! renders, the angle convention, front against back, determinism, the labels file, and the
-//! command's refusals.
+//! renders, the angle convention, front against back, determinism, the labels file, the
+//! command's refusals, and what sets head domain B apart from A.
 
 use std::path::Path;
 use std::process::Command;
@@ -12,13 +12,21 @@ use ssv_core::Viewpoint;
 use ssv_train::synth::mesh::{ellipsoid, Material, Mesh, Vec3};
 use ssv_train::synth::raster::{render_mesh, Background, Camera, Lighting};
 use ssv_train::synth::{
-    read_labels, render, sample, write_collection, Category, Factors, Shape, SynthError,
-    SynthOptions, FACTORS_FILE, FACTORS_HEADER, LABELS_HEADER,
+    read_labels, render, sample, sample_in, write_collection, Category, Domain, Factors, Shape,
+    SynthError, SynthOptions, FACTORS_FILE, FACTORS_HEADER, LABELS_HEADER,
 };
+
+/// Every renderer: both categories of domain A, and domain B's heads.
+const SOURCES: [(Category, Domain); 3] = [
+    (Category::Head, Domain::A),
+    (Category::Car, Domain::A),
+    (Category::Head, Domain::B),
+];
 
 fn options(category: Category, n: usize, size: u32, seed: u64, out: &Path) -> SynthOptions {
     SynthOptions {
         category,
+        domain: Domain::A,
         n,
         size,
         seed,
@@ -61,9 +69,9 @@ fn flipped_render_is_the_render_of_the_flipped_viewpoint() {
         (80.0, 35.0, -28.0),
         (150.0, -20.0, 8.0),
     ];
-    for category in Category::ALL {
+    for (category, domain) in SOURCES {
         for index in 0..2 {
-            let style = sample(category, 7, index).1.symmetric();
+            let style = sample_in(category, domain, 7, index).1.symmetric();
             for (a, e, t) in views {
                 let v = Viewpoint::from_deg(a, e, t);
                 let direct = render(&style, &v, 40);
@@ -71,7 +79,7 @@ fn flipped_render_is_the_render_of_the_flipped_viewpoint() {
                 let diff = max_abs_diff(&mirrored(&direct), &flipped);
                 assert!(
                     diff <= 2,
-                    "{category} style {index} at ({a}, {e}, {t}): max difference {diff}/255"
+                    "{category} {domain} style {index} at ({a}, {e}, {t}): max difference {diff}/255"
                 );
                 // And the check can fail: the unflipped render is not its own mirror image.
                 assert!(
@@ -118,6 +126,7 @@ fn a_marker_lands_where_r_transpose_p_predicts() {
         direction: -Vec3::z(),
         intensity: 0.5,
         ambient: 0.3,
+        colour: [1.0; 3],
     };
     let background = Background::uniform([0.0, 0.0, 0.0]);
     let size = 64;
@@ -185,6 +194,7 @@ fn documented_turns_of_a_head() {
         direction: -Vec3::z(),
         intensity: 0.0,
         ambient: 1.0,
+        colour: [1.0; 3],
     };
     let Shape::Head(head) = &mut style.shape else {
         unreachable!()
@@ -264,12 +274,19 @@ fn tail_lights_follow_the_convention() {
 }
 
 /// Front and back views differ a lot (the viewpoint is recoverable over the whole range):
-/// the mean difference over the object's pixels, against the back and its mirror image.
+/// the mean difference over the object's pixels, against the back and its mirror image. In
+/// domain B a bald head with a beard the colour of its skin comes close, as in photographs,
+/// so there each style need only differ by 8 and the mean by 15.
 #[test]
 fn front_and_back_are_distinguishable() {
-    for category in Category::ALL {
+    for (category, domain) in SOURCES {
+        let (each, mean) = match domain {
+            Domain::A => (15.0, 15.0),
+            Domain::B => (8.0, 15.0),
+        };
+        let mut total = 0.0;
         for index in 0..6 {
-            let (_, style) = sample(category, 11, index);
+            let (_, style) = sample_in(category, domain, 11, index);
             let style = style.symmetric();
             let ground = style.background.from.map(|c| (c * 255.0).round() as i32);
             let size = 48;
@@ -289,10 +306,16 @@ fn front_and_back_are_distinguishable() {
             };
             let d = object_diff(&front, &back).min(object_diff(&mirrored(&front), &back));
             assert!(
-                d > 15.0,
-                "{category} style {index}: front and back differ by {d:.1}/255 on the object"
+                d > each,
+                "{category} {domain} style {index}: front and back differ by {d:.1}/255 on the object"
             );
+            total += d;
         }
+        assert!(
+            total / 6.0 > mean,
+            "{category} {domain}: front and back differ by {:.1}/255 on average",
+            total / 6.0
+        );
     }
 }
 
@@ -313,33 +336,42 @@ fn folder_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
 
 #[test]
 fn collections_are_deterministic_for_a_seed_and_any_thread_count() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dirs: Vec<_> = ["a", "b", "c"].iter().map(|d| tmp.path().join(d)).collect();
-    let mut one = options(Category::Head, 6, 24, 5, &dirs[0]);
-    one.threads = Some(1);
-    write_collection(&one).unwrap();
-    let mut two = options(Category::Head, 6, 24, 5, &dirs[1]);
-    two.threads = Some(2);
-    write_collection(&two).unwrap();
-    let other_seed = options(Category::Head, 6, 24, 6, &dirs[2]);
-    write_collection(&other_seed).unwrap();
-    let (a, b, c) = (
-        folder_bytes(&dirs[0]),
-        folder_bytes(&dirs[1]),
-        folder_bytes(&dirs[2]),
-    );
-    assert_eq!(a.len(), 8, "6 images, labels.csv and factors.csv");
-    assert!(a == b, "1 and 2 threads wrote different collections");
-    for ((name, x), (_, y)) in a.iter().zip(&c) {
-        assert_ne!(x, y, "{name} is the same for seeds 5 and 6");
+    for domain in Domain::ALL {
+        let tmp = tempfile::tempdir().unwrap();
+        let dirs: Vec<_> = ["a", "b", "c"].iter().map(|d| tmp.path().join(d)).collect();
+        let head = |n, seed, dir: &Path, threads| SynthOptions {
+            domain,
+            threads: Some(threads),
+            ..options(Category::Head, n, 24, seed, dir)
+        };
+        write_collection(&head(6, 5, &dirs[0], 1)).unwrap();
+        write_collection(&head(6, 5, &dirs[1], 2)).unwrap();
+        write_collection(&head(6, 6, &dirs[2], 1)).unwrap();
+        let (a, b, c) = (
+            folder_bytes(&dirs[0]),
+            folder_bytes(&dirs[1]),
+            folder_bytes(&dirs[2]),
+        );
+        assert_eq!(a.len(), 8, "6 images, labels.csv and factors.csv");
+        assert!(
+            a == b,
+            "domain {domain}: 1 and 2 threads wrote different collections"
+        );
+        for ((name, x), (_, y)) in a.iter().zip(&c) {
+            assert_ne!(
+                x, y,
+                "domain {domain}: {name} is the same for seeds 5 and 6"
+            );
+        }
+        // Image i does not depend on n.
+        let fewer = tmp.path().join("fewer");
+        write_collection(&head(2, 5, &fewer, 1)).unwrap();
+        assert_eq!(
+            std::fs::read(fewer.join("images/00001.png")).unwrap(),
+            std::fs::read(dirs[0].join("images/00001.png")).unwrap(),
+            "domain {domain}"
+        );
     }
-    // Image i does not depend on n.
-    let fewer = tmp.path().join("fewer");
-    write_collection(&options(Category::Head, 2, 24, 5, &fewer)).unwrap();
-    assert_eq!(
-        std::fs::read(fewer.join("images/00001.png")).unwrap(),
-        std::fs::read(dirs[0].join("images/00001.png")).unwrap()
-    );
 }
 
 #[test]
@@ -383,9 +415,13 @@ fn factors_list_each_image_style() {
 #[test]
 fn labels_round_trip_and_lie_in_range() {
     let tmp = tempfile::tempdir().unwrap();
-    for category in Category::ALL {
-        let dir = tmp.path().join(category.name());
-        let report = write_collection(&options(category, 12, 16, 3, &dir)).unwrap();
+    for (category, domain) in SOURCES {
+        let dir = tmp.path().join(format!("{category}-{domain}"));
+        let options = SynthOptions {
+            domain,
+            ..options(category, 12, 16, 3, &dir)
+        };
+        let report = write_collection(&options).unwrap();
         assert_eq!(report.images, 12);
         let text = std::fs::read_to_string(dir.join("labels.csv")).unwrap();
         assert_eq!(text.lines().next(), Some(LABELS_HEADER));
@@ -396,7 +432,7 @@ fn labels_round_trip_and_lie_in_range() {
             assert_eq!(label.file, format!("images/{i:05}.png"));
             let img = image::open(dir.join(&label.file)).unwrap();
             assert_eq!((img.width(), img.height()), (16, 16));
-            let (used, _) = sample(category, 3, i as u64);
+            let (used, _) = sample_in(category, domain, 3, i as u64);
             for (k, (got, want)) in label
                 .viewpoint
                 .as_array()
@@ -436,6 +472,11 @@ fn viewpoints_cover_the_documented_ranges() {
     assert!(near(span(&cars, 0), (-180.0, 180.0)));
     assert!(near(span(&cars, 1), (-35.0, 5.0)));
     assert!(near(span(&cars, 2), (-10.0, 10.0)));
+    // Domain B keeps A's ranges: image i of a seed is seen from the same viewpoint in both.
+    for i in 0..400 {
+        let b = sample_in(Category::Head, Domain::B, 1, i).0.to_deg();
+        assert_eq!(b, heads[i as usize], "image {i}");
+    }
 }
 
 #[test]
@@ -539,12 +580,12 @@ fn the_command_writes_a_collection_and_refuses_to_overwrite_it() {
     assert!(String::from_utf8_lossy(&unknown.stderr).contains("head or car"));
 }
 
-/// Every category's style keeps its object mirror-symmetric about x = 0.
+/// Every renderer's style keeps its object mirror-symmetric about x = 0.
 #[test]
 fn objects_are_mirror_symmetric() {
-    for category in Category::ALL {
-        for index in 0..4 {
-            let mesh: Mesh = sample(category, 9, index).1.mesh();
+    for (category, domain) in SOURCES {
+        for index in 0..8 {
+            let mesh: Mesh = sample_in(category, domain, 9, index).1.mesh();
             let mirror = mesh.mirror_x();
             let key = |m: &Mesh| {
                 let mut corners: Vec<[i64; 3]> = m
@@ -558,7 +599,114 @@ fn objects_are_mirror_symmetric() {
                 corners.sort();
                 corners
             };
-            assert!(key(&mesh) == key(&mirror), "{category} style {index}");
+            assert!(
+                key(&mesh) == key(&mirror),
+                "{category} {domain} style {index}"
+            );
         }
     }
+}
+
+/// What sets domain B apart, drawn as documented in docs/synthetic-data.md: over 400 styles,
+/// accessories at about their rates, lights from varied directions and colours, textured
+/// backgrounds, a looser perspective crop and sensor effects; domain A has none of these.
+#[test]
+fn domain_b_draws_what_sets_it_apart_from_a() {
+    use ssv_train::synth::smooth_head::Beard;
+    let n = 400;
+    let styles: Vec<_> = (0..n)
+        .map(|i| sample_in(Category::Head, Domain::B, 2, i).1)
+        .collect();
+    let rate = |f: &dyn Fn(&ssv_train::synth::Style) -> bool| {
+        styles.iter().filter(|s| f(s)).count() as f64 / n as f64
+    };
+    let head = |s: &ssv_train::synth::Style| match &s.shape {
+        Shape::SmoothHead(h) => h.clone(),
+        other => panic!("domain B drew {other:?}"),
+    };
+    let near = |got: f64, want: f64| (got - want).abs() < 0.08;
+    assert!(near(rate(&|s| head(s).glasses.is_some()), 0.35));
+    assert!(near(rate(&|s| head(s).hat.is_some()), 0.30));
+    assert!(near(rate(&|s| head(s).beard == Beard::Full), 0.20));
+    assert!(near(rate(&|s| head(s).hairline.is_none()), 0.10));
+    assert!(near(rate(&|s| head(s).long_hair), 0.36));
+    assert!(near(rate(&|s| s.background.texture.is_some()), 0.85));
+    assert!(near(rate(&|s| s.sensor.jpeg_quality.is_some()), 0.70));
+    assert!(near(rate(&|s| s.sensor.blur > 0.0), 0.70));
+    assert!(rate(&|s| s.lighting.direction.x.abs() > 0.5) > 0.3);
+    assert!(rate(&|s| s.lighting.colour[0] - s.lighting.colour[2] > 0.1) > 0.12);
+    assert!(rate(&|s| s.lighting.colour[2] - s.lighting.colour[0] > 0.1) > 0.12);
+    assert!(styles
+        .iter()
+        .all(|s| s.lens.is_some_and(|d| (2.2..4.5).contains(&d))));
+    assert!(styles.iter().all(|s| (0.80..0.95).contains(&s.crop_scale)));
+
+    for i in 0..100 {
+        let a = sample(Category::Head, 2, i).1;
+        assert!(matches!(a.shape, Shape::Head(_)));
+        assert_eq!((a.lens, a.background.texture), (None, None));
+        assert_eq!(a.sensor, ssv_train::synth::sensor::Sensor::NONE);
+        assert_eq!(a.lighting.direction.x, 0.0);
+        assert_eq!(a.lighting.colour, [1.0; 3]);
+    }
+}
+
+/// The same viewpoint in both domains gives images far apart: B is not A with noise.
+#[test]
+fn the_domains_render_the_same_viewpoint_differently() {
+    let mut total = 0.0;
+    for i in 0..8 {
+        let (v, a) = sample_in(Category::Head, Domain::A, 4, i);
+        let (w, b) = sample_in(Category::Head, Domain::B, 4, i);
+        assert_eq!(v.to_deg(), w.to_deg());
+        total += mean_abs_diff(&render(&a, &v, 32), &render(&b, &v, 32));
+    }
+    assert!(total / 8.0 > 25.0, "mean difference {}/255", total / 8.0);
+}
+
+#[test]
+fn domain_b_exists_for_heads_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("cars-b");
+    let cars_b = SynthOptions {
+        domain: Domain::B,
+        ..options(Category::Car, 2, 16, 0, &dir)
+    };
+    match write_collection(&cars_b) {
+        Err(SynthError::Options(message)) => {
+            assert!(message.contains("heads only"), "{message}")
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(!dir.exists());
+    let out = tmp.path().join("heads-b");
+    let run = Command::new(env!("CARGO_BIN_EXE_ssv-train"))
+        .args(["synth", "--category", "head", "--domain", "b", "--n", "2"])
+        .args(["--size", "16", "--seed", "3", "--threads", "1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let (v, style) = sample_in(Category::Head, Domain::B, 3, 1);
+    let written = image::open(out.join("images/00001.png")).unwrap().to_rgb8();
+    assert_eq!(written, render(&style, &v, 16));
+    let unknown = Command::new(env!("CARGO_BIN_EXE_ssv-train"))
+        .args([
+            "synth",
+            "--category",
+            "head",
+            "--domain",
+            "c",
+            "--n",
+            "1",
+            "--out",
+        ])
+        .arg(tmp.path().join("c"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&unknown.stderr).contains("a or b"));
 }

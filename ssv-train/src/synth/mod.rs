@@ -6,6 +6,12 @@
 //! category's range, tightly cropped: the frame is a fixed canonical size per category, so the
 //! object fills most of it at every viewpoint.
 //!
+//! Heads come from two [`Domain`]s, as a source and a target collection do: `a` (the
+//! default), a head of parts under one light from above the camera, and `b`, another head
+//! geometry ([`smooth_head`]) with accessories, lit from varied directions in varied colours,
+//! over textured backgrounds, framed more loosely through a perspective lens, and degraded by
+//! a camera's blur, noise and JPEG ([`sensor`]). Both keep the angle convention and ranges.
+//!
 //! # Angle convention (docs/method.md, "Angles and rotations")
 //! S renders its canonical volume so that the output voxel at normalized `q = (x, y, z)` (x
 //! over the image width left to right, y over its height *top to bottom*, z the depth the
@@ -37,6 +43,8 @@ pub mod car;
 pub mod head;
 pub mod mesh;
 pub mod raster;
+pub mod sensor;
+pub mod smooth_head;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -56,10 +64,15 @@ use crate::config::ViewpointRange;
 use car::CarStyle;
 use head::HeadStyle;
 use mesh::{Mesh, Vec3};
-use raster::{Background, Camera, Lighting};
+use raster::{Background, Camera, Lighting, Texture};
+use sensor::Sensor;
+use smooth_head::SmoothHeadStyle;
 
 /// Samples per pixel side: each pixel is the mean of `SUPERSAMPLE^2` samples.
 pub const SUPERSAMPLE: u32 = 3;
+
+/// The largest `--size`: renders are held in memory at `SUPERSAMPLE^2` samples a pixel.
+pub const MAX_SIZE: u32 = 4096;
 
 /// The file of labels, in the collection's folder.
 pub const LABELS_FILE: &str = "labels.csv";
@@ -139,11 +152,55 @@ impl FromStr for Category {
     }
 }
 
+/// Where a collection's images come from: two renderers of one category, differing as a
+/// source collection and a target one do (docs/synthetic-data.md, "Two head domains").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Domain {
+    #[default]
+    A,
+    B,
+}
+
+impl Domain {
+    pub const ALL: [Domain; 2] = [Domain::A, Domain::B];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Domain::A => "a",
+            Domain::B => "b",
+        }
+    }
+
+    /// Whether this domain has a renderer for `category` (domain B is heads only).
+    pub fn has(self, category: Category) -> bool {
+        self == Domain::A || category == Category::Head
+    }
+}
+
+impl fmt::Display for Domain {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Domain {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Domain::ALL
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| format!("unknown domain {s:?} (a or b)"))
+    }
+}
+
 /// The object of one image.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Shape {
     Head(HeadStyle),
     Car(CarStyle),
+    /// Domain B's head.
+    SmoothHead(SmoothHeadStyle),
 }
 
 /// Everything random about an image except its viewpoint.
@@ -156,6 +213,11 @@ pub struct Style {
     pub crop_scale: f64,
     /// Where the object's centre lands, in normalized frame coordinates ([-1, 1] across).
     pub crop_shift: Vector2<f64>,
+    /// The pinhole's distance in frame half-widths ([`Camera::distance`]); `None`:
+    /// orthographic, as S renders.
+    pub lens: Option<f64>,
+    /// What the camera does to the render afterwards.
+    pub sensor: Sensor,
 }
 
 impl Style {
@@ -177,6 +239,7 @@ impl Style {
             direction,
             intensity: rng.random_range(0.55..0.95),
             ambient: rng.random_range(0.20..0.45),
+            colour: [1.0; 3],
         };
         let from = random_colour(rng);
         let to = if rng.random_bool(0.3) {
@@ -189,6 +252,7 @@ impl Style {
             from,
             to,
             direction: Vector2::new(angle.cos(), angle.sin()),
+            texture: None,
         };
         Self {
             shape,
@@ -196,6 +260,79 @@ impl Style {
             background,
             crop_scale: rng.random_range(0.95..1.05),
             crop_shift: Vector2::new(rng.random_range(-0.06..0.06), rng.random_range(-0.06..0.06)),
+            lens: None,
+            sensor: Sensor::NONE,
+        }
+    }
+
+    /// A random style of domain B's heads: a [`SmoothHeadStyle`]; one light from up to 75
+    /// degrees aside and from 50 degrees above to 20 below the camera, tinted from warm to
+    /// cool; a gradient background under blotches of another colour (most images); the head
+    /// at 80-95% of domain A's size, shifted up to 10% of the width; a pinhole 2.2-4.5
+    /// half-widths away; blur up to 2.5% of the width, noise up to 0.04 and JPEG at quality
+    /// 20-90, each in 70% of the images.
+    pub fn sample_b(rng: &mut impl Rng) -> Self {
+        let shape = Shape::SmoothHead(SmoothHeadStyle::sample(rng));
+        let yaw = rng.random_range(-75.0f64..75.0).to_radians();
+        let pitch = rng.random_range(-50.0f64..20.0).to_radians();
+        let tint = lerp3(
+            [1.0, 0.82, 0.62],
+            [0.70, 0.82, 1.0],
+            rng.random_range(0.0..1.0),
+        );
+        let lighting = Lighting {
+            direction: Vec3::new(
+                yaw.sin() * pitch.cos(),
+                pitch.sin(),
+                -yaw.cos() * pitch.cos(),
+            ),
+            intensity: rng.random_range(0.5..1.0),
+            ambient: rng.random_range(0.15..0.40),
+            colour: lerp3(tint, [1.0; 3], rng.random_range(0.0..0.6)),
+        };
+        let from = random_colour(rng);
+        let to = random_colour(rng);
+        let angle = rng.random_range(0.0..std::f64::consts::TAU);
+        let texture = rng.random_bool(0.85).then(|| Texture {
+            colour: random_colour(rng),
+            cells: rng.random_range(2.0..9.0),
+            amount: rng.random_range(0.4..1.0),
+            seed: rng.random(),
+        });
+        let background = Background {
+            from,
+            to,
+            direction: Vector2::new(angle.cos(), angle.sin()),
+            texture,
+        };
+        let crop_scale = rng.random_range(0.80..0.95);
+        let crop_shift = Vector2::new(rng.random_range(-0.10..0.10), rng.random_range(-0.10..0.10));
+        let lens = Some(rng.random_range(2.2..4.5));
+        let blur = if rng.random_bool(0.7) {
+            rng.random_range(0.0..0.025)
+        } else {
+            0.0
+        };
+        let noise = if rng.random_bool(0.7) {
+            rng.random_range(0.0..0.04)
+        } else {
+            0.0
+        };
+        let noise_seed = rng.random();
+        let jpeg_quality = rng.random_bool(0.7).then(|| rng.random_range(20..=90));
+        Self {
+            shape,
+            lighting,
+            background,
+            crop_scale,
+            crop_shift,
+            lens,
+            sensor: Sensor {
+                blur,
+                noise,
+                noise_seed,
+                jpeg_quality,
+            },
         }
     }
 
@@ -211,6 +348,7 @@ impl Style {
         let ramp = luma(b.to) - luma(b.from);
         let (object, detail) = match &self.shape {
             Shape::Head(h) => (h.skin, h.hair),
+            Shape::SmoothHead(h) => (h.skin, h.hair),
             Shape::Car(c) => (c.paint, c.hub),
         };
         [
@@ -229,14 +367,14 @@ impl Style {
 
     pub fn category(&self) -> Category {
         match self.shape {
-            Shape::Head(_) => Category::Head,
+            Shape::Head(_) | Shape::SmoothHead(_) => Category::Head,
             Shape::Car(_) => Category::Car,
         }
     }
 
     /// The same object under a mirror-symmetric setting: the light moved into the `x = 0`
-    /// plane of the camera, no crop shift, a uniform background. Its renders of `(a, e, t)`
-    /// and `(-a, e, -t)` are mirror images of each other.
+    /// plane of the camera, no crop shift, a uniform background, no noise or JPEG (blur and the
+    /// lens stay). Its renders of `(a, e, t)` and `(-a, e, -t)` are mirror images of each other.
     pub fn symmetric(&self) -> Self {
         let d = self.lighting.direction;
         let direction = Vec3::new(0.0, d.y, d.z)
@@ -251,6 +389,8 @@ impl Style {
             background: Background::uniform(self.background.from),
             crop_scale: self.crop_scale,
             crop_shift: Vector2::zeros(),
+            lens: self.lens,
+            sensor: self.sensor.symmetric(),
         }
     }
 
@@ -258,6 +398,7 @@ impl Style {
     pub fn mesh(&self) -> Mesh {
         match &self.shape {
             Shape::Head(h) => h.mesh(),
+            Shape::SmoothHead(h) => h.mesh(),
             Shape::Car(c) => c.mesh(),
         }
     }
@@ -269,6 +410,7 @@ impl Style {
             self.category().half_extent() / self.crop_scale,
             self.crop_shift,
         )
+        .with_distance(self.lens)
     }
 }
 
@@ -283,26 +425,38 @@ pub fn sample_viewpoint(category: Category, rng: &mut impl Rng) -> Viewpoint {
     Viewpoint::new(azimuth, elevation, tilt)
 }
 
-/// The viewpoint and style of image `index` of a collection with `seed`: drawn in that order
-/// from ChaCha8 stream `index` of `seed`.
+/// The viewpoint and style of image `index` of a domain A collection with `seed`
+/// ([`sample_in`]).
 pub fn sample(category: Category, seed: u64, index: u64) -> (Viewpoint, Style) {
+    sample_in(category, Domain::A, seed, index)
+}
+
+/// The viewpoint and style of image `index` of a `domain` collection with `seed`: drawn in
+/// that order from ChaCha8 stream `index` of `seed`. Domain B exists for heads only; asked for
+/// cars, this draws domain A's.
+pub fn sample_in(category: Category, domain: Domain, seed: u64, index: u64) -> (Viewpoint, Style) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(index);
     let viewpoint = sample_viewpoint(category, &mut rng);
-    let style = Style::sample(category, &mut rng);
+    let style = if domain == Domain::B && category == Category::Head {
+        Style::sample_b(&mut rng)
+    } else {
+        Style::sample(category, &mut rng)
+    };
     (viewpoint, style)
 }
 
 /// Renders `style`'s object seen from `viewpoint` into a `size x size` image.
 pub fn render(style: &Style, viewpoint: &Viewpoint, size: u32) -> RgbImage {
-    raster::render_mesh(
+    let image = raster::render_mesh(
         &style.mesh(),
         &style.camera(viewpoint),
         &style.lighting,
         &style.background,
         size,
         SUPERSAMPLE,
-    )
+    );
+    style.sensor.apply(image)
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -342,6 +496,7 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
 #[derive(Debug, Clone)]
 pub struct SynthOptions {
     pub category: Category,
+    pub domain: Domain,
     /// Number of images.
     pub n: usize,
     /// Image side in pixels.
@@ -382,10 +537,16 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     if options.n == 0 {
         return Err(SynthError::Options("--n must be at least 1".into()));
     }
-    if options.size < 16 {
+    if !(16..=MAX_SIZE).contains(&options.size) {
         return Err(SynthError::Options(format!(
-            "--size must be at least 16, got {}",
+            "--size must be from 16 to {MAX_SIZE}, got {}",
             options.size
+        )));
+    }
+    if !options.domain.has(options.category) {
+        return Err(SynthError::Options(format!(
+            "domain {} exists for heads only, not {}s",
+            options.domain, options.category
         )));
     }
     if options.threads == Some(0) {
@@ -430,12 +591,13 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
         pool = pool.num_threads(t);
     }
     let pool = pool.build()?;
-    let (category, n, size, seed) = (options.category, options.n, options.size, options.seed);
+    let (category, domain) = (options.category, options.domain);
+    let (n, size, seed) = (options.n, options.size, options.seed);
     let rows: Vec<(Label, Factors)> = pool.install(|| {
         (0..n)
             .into_par_iter()
             .map(|i| {
-                let (viewpoint, style) = sample(category, seed, i as u64);
+                let (viewpoint, style) = sample_in(category, domain, seed, i as u64);
                 let file = image_file(i, n);
                 let path = out.join(&file);
                 render(&style, &viewpoint, size)

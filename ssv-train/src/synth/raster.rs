@@ -1,6 +1,7 @@
-//! A small software rasteriser: orthographic camera, z-buffer, back-face culling, Lambert +
-//! ambient + Blinn-Phong highlights (Schlick's cheap power) with interpolated normals, anti-aliasing by supersampling and
-//! a box filter.
+//! A small software rasteriser: orthographic or perspective camera, z-buffer, back-face
+//! culling, Lambert + ambient + Blinn-Phong highlights (Schlick's cheap power) with
+//! interpolated normals, anti-aliasing by supersampling and a box filter, over a gradient
+//! background with an optional procedural texture.
 //!
 //! Camera space is the space of S's output volume (docs/method.md, "Angles and rotations"): a
 //! canonical point `p` lies at `q = R^T p` with `R = R_az(a) R_el(e) R_ct(t)`; `q.x` runs over
@@ -24,22 +25,45 @@ pub struct Camera {
     pub half_extent: f64,
     /// Where the canonical origin lands, in normalized frame coordinates.
     pub shift: Vector2<f64>,
+    /// `None`: orthographic. `Some(d)`: a pinhole at distance `d` (in frame half-widths) in
+    /// front of the object's centre; the plane through the centre keeps the orthographic
+    /// scale, nearer parts grow. `d` must exceed the object's radius in the same units.
+    pub distance: Option<f64>,
 }
 
 impl Camera {
+    /// An orthographic camera.
     pub fn new(viewpoint: &Viewpoint, half_extent: f64, shift: Vector2<f64>) -> Self {
         Self {
             to_camera: rotation_matrix(viewpoint).transpose(),
             half_extent,
             shift,
+            distance: None,
         }
     }
 
-    /// Normalized frame coordinates `(x, y)` in [-1, 1] (x right, y down) and depth `z` (in
-    /// the same scale; smaller is nearer) of the canonical point `p`.
+    /// The same crop seen through a pinhole at `distance` frame half-widths.
+    pub fn with_distance(self, distance: Option<f64>) -> Self {
+        Self { distance, ..self }
+    }
+
+    /// Normalized frame coordinates `(x, y)` in [-1, 1] (x right, y down) and a depth key `z`
+    /// (smaller is nearer) of the canonical point `p`. Orthographic: `z` is the depth in frame
+    /// units. Perspective: `z = depth / (d + depth)`, which orders points as depth does and,
+    /// unlike depth, is affine over a projected triangle, so the z-buffer interpolates it exactly.
     pub fn project(&self, p: &Vec3) -> Vec3 {
         let q = self.to_camera * p / self.half_extent;
-        Vec3::new(q.x + self.shift.x, q.y + self.shift.y, q.z)
+        match self.distance {
+            None => Vec3::new(q.x + self.shift.x, q.y + self.shift.y, q.z),
+            Some(d) => {
+                let k = d / (d + q.z);
+                Vec3::new(
+                    q.x * k + self.shift.x,
+                    q.y * k + self.shift.y,
+                    q.z / (d + q.z),
+                )
+            }
+        }
     }
 
     /// The continuous pixel position `(column, row)` of `p` in a `size`-pixel image (pixel
@@ -59,15 +83,29 @@ pub struct Lighting {
     pub direction: Vec3,
     pub intensity: f32,
     pub ambient: f32,
+    /// The light's colour, multiplying its diffuse and highlight terms (white: `[1.0; 3]`).
+    pub colour: [f32; 3],
 }
 
 /// A linear gradient from `from` to `to` along `direction` (normalized frame coordinates),
-/// reaching the end colours at the frame's edges.
+/// reaching the end colours at the frame's edges, optionally under a [`Texture`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Background {
     pub from: [f32; 3],
     pub to: [f32; 3],
     pub direction: Vector2<f64>,
+    pub texture: Option<Texture>,
+}
+
+/// Blotches of `colour` over the gradient: two octaves of value noise with `cells` lattice
+/// cells across the frame, mixed in by up to `amount` (clutter behind the object, as in
+/// photographs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Texture {
+    pub colour: [f32; 3],
+    pub cells: f64,
+    pub amount: f32,
+    pub seed: u64,
 }
 
 impl Background {
@@ -76,13 +114,53 @@ impl Background {
             from: color,
             to: color,
             direction: Vector2::new(0.0, 1.0),
+            texture: None,
         }
     }
 
     fn at(&self, x: f64, y: f64) -> [f32; 3] {
         let t = (0.5 + 0.5 * (self.direction.x * x + self.direction.y * y)).clamp(0.0, 1.0) as f32;
-        std::array::from_fn(|c| self.from[c] + (self.to[c] - self.from[c]) * t)
+        let base = std::array::from_fn(|c| self.from[c] + (self.to[c] - self.from[c]) * t);
+        match &self.texture {
+            None => base,
+            Some(texture) => {
+                let w = texture.amount * texture.noise(x, y);
+                std::array::from_fn(|c| base[c] + (texture.colour[c] - base[c]) * w)
+            }
+        }
     }
+}
+
+impl Texture {
+    /// Fractal value noise in [0, 1] at normalized frame coordinates `(x, y)`.
+    fn noise(&self, x: f64, y: f64) -> f32 {
+        let (u, v) = ((x + 1.0) * 0.5 * self.cells, (y + 1.0) * 0.5 * self.cells);
+        let coarse = value_noise(u, v, self.seed);
+        let fine = value_noise(2.0 * u, 2.0 * v, self.seed ^ 0x9e37_79b9_7f4a_7c15);
+        ((2.0 * coarse + fine) / 3.0) as f32
+    }
+}
+
+/// Smoothly interpolated lattice values in [0, 1], one per integer point from a hash.
+fn value_noise(u: f64, v: f64, seed: u64) -> f64 {
+    let (i, j) = (u.floor(), v.floor());
+    let smooth = |t: f64| t * t * (3.0 - 2.0 * t);
+    let (fu, fv) = (smooth(u - i), smooth(v - j));
+    let at = |di: i64, dj: i64| lattice(i as i64 + di, j as i64 + dj, seed);
+    let top = at(0, 0) + (at(1, 0) - at(0, 0)) * fu;
+    let bottom = at(0, 1) + (at(1, 1) - at(0, 1)) * fu;
+    top + (bottom - top) * fv
+}
+
+/// A uniform value in [0, 1) for a lattice point: SplitMix64's finaliser of its coordinates.
+fn lattice(i: i64, j: i64, seed: u64) -> f64 {
+    let mut z = seed
+        .wrapping_add((i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15))
+        .wrapping_add((j as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f));
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
 }
 
 /// A vertex after projection: sample-grid position, depth, camera-space normal.
@@ -199,8 +277,7 @@ pub fn render_mesh(
                     nrm.iter_mut().for_each(|v| *v /= len);
                 }
                 let dot = |u: &[f32; 3]| nrm[0] * u[0] + nrm[1] * u[1] + nrm[2] * u[2];
-                let diffuse = dot(&light).max(0.0);
-                let shade = lighting.ambient + lighting.intensity * diffuse + m.emission;
+                let diffuse = lighting.intensity * dot(&light).max(0.0);
                 let highlight = if m.specular > 0.0 && diffuse > 0.0 {
                     // Schlick's approximation of cos^shininess: t / (n - n t + t).
                     let t = dot(&half).max(0.0);
@@ -208,7 +285,11 @@ pub fn render_mesh(
                 } else {
                     0.0
                 };
-                color[idx] = std::array::from_fn(|k| m.color[k] * shade + highlight);
+                let tint = lighting.colour;
+                color[idx] = std::array::from_fn(|k| {
+                    let shade = lighting.ambient + diffuse * tint[k] + m.emission;
+                    m.color[k] * shade + highlight * tint[k]
+                });
             }
         }
     }
@@ -270,6 +351,7 @@ mod tests {
             direction: -Vec3::z(),
             intensity: 0.0,
             ambient: 1.0,
+            colour: [1.0; 3],
         }
     }
 
@@ -332,6 +414,7 @@ mod tests {
             direction: Vec3::new(3f64.sqrt() / 2.0, 0.0, -0.5),
             intensity: 0.6,
             ambient: 0.2,
+            colour: [1.0; 3],
         };
         let black = Background::uniform([0.0, 0.0, 0.0]);
         let img = render_mesh(
@@ -351,11 +434,94 @@ mod tests {
             from: [0.0, 0.0, 0.0],
             to: [1.0, 1.0, 1.0],
             direction: Vector2::new(1.0, 0.0),
+            texture: None,
         };
         let camera = Camera::new(&Viewpoint::default(), 1.0, Vector2::zeros());
         let img = render_mesh(&Mesh::new(), &camera, &flat_light(), &background, 4, 1);
         // Pixel centres at x = -0.75, -0.25, 0.25, 0.75: t = 0.125 ... 0.875.
         let row: Vec<u8> = (0..4).map(|x| img.get_pixel(x, 0)[0]).collect();
         assert_eq!(row, [32, 96, 159, 223]);
+    }
+
+    #[test]
+    fn perspective_magnifies_what_is_nearer_by_hand() {
+        let camera = Camera::new(&Viewpoint::default(), 2.0, Vector2::new(0.1, 0.0))
+            .with_distance(Some(3.0));
+        // p = (1, -0.5, -1.5) canonical: q = (0.5, -0.25, -0.75) in frame units, k = 3 / 2.25.
+        let q = camera.project(&Vec3::new(1.0, -0.5, -1.5));
+        let k = 3.0 / 2.25;
+        assert!((q.x - (0.5 * k + 0.1)).abs() < 1e-12);
+        assert!((q.y + 0.25 * k).abs() < 1e-12);
+        assert!((q.z - (-0.75 / 2.25)).abs() < 1e-12);
+        // The centre plane keeps the orthographic scale; the depth key keeps depth's order.
+        let centre = camera.project(&Vec3::new(1.0, 0.0, 0.0));
+        assert!((centre.x - 0.6).abs() < 1e-12 && centre.z == 0.0);
+        let far = camera.project(&Vec3::new(0.0, 0.0, 1.0));
+        assert!(q.z < centre.z && centre.z < far.z);
+    }
+
+    #[test]
+    fn under_perspective_a_nearer_square_looks_larger_and_wins() {
+        let red = Material::matte([1.0, 0.0, 0.0]);
+        let camera =
+            Camera::new(&Viewpoint::default(), 1.0, Vector2::zeros()).with_distance(Some(2.0));
+        let black = Background::uniform([0.0, 0.0, 0.0]);
+        // The same square at depth 0 spans pixels 4..12 of 16; at depth -0.4 (nearer), it is
+        // scaled by 2 / 1.6 and spans 3..13.
+        let width = |depth: f64| {
+            let img = render_mesh(
+                &square(-0.5, -0.5, 0.5, 0.5, depth, false, WHITE),
+                &camera,
+                &flat_light(),
+                &black,
+                16,
+                1,
+            );
+            (0..16).filter(|&x| img.get_pixel(x, 8)[0] > 128).count()
+        };
+        assert_eq!(width(0.0), 8);
+        assert_eq!(width(-0.4), 10);
+        let mut mesh = square(-0.8, -0.8, 0.8, 0.8, 0.3, false, WHITE);
+        mesh.extend(&square(-0.3, -0.3, 0.3, 0.3, -0.3, false, red));
+        let img = render_mesh(&mesh, &camera, &flat_light(), &black, 16, 1);
+        assert_eq!(img.get_pixel(8, 8).0, [255, 0, 0]);
+        assert_eq!(img.get_pixel(2, 8).0, [255, 255, 255]);
+    }
+
+    #[test]
+    fn texture_noise_is_a_deterministic_field_in_the_unit_range() {
+        let texture = Texture {
+            colour: [1.0, 1.0, 1.0],
+            cells: 5.0,
+            amount: 1.0,
+            seed: 7,
+        };
+        let samples: Vec<f32> = (0..400)
+            .map(|i| texture.noise(-1.0 + 0.005 * i as f64, 0.3 - 0.004 * i as f64))
+            .collect();
+        assert!(samples.iter().all(|v| (0.0..=1.0).contains(v)));
+        let spread = samples.iter().cloned().fold(f32::NEG_INFINITY, f32::max)
+            - samples.iter().cloned().fold(f32::INFINITY, f32::min);
+        assert!(spread > 0.3, "a flat texture: spread {spread}");
+        // Continuous: neighbouring samples are close.
+        assert!(samples.windows(2).all(|w| (w[0] - w[1]).abs() < 0.1));
+        let other = Texture { seed: 8, ..texture };
+        assert_eq!(texture.noise(0.2, 0.4), texture.noise(0.2, 0.4));
+        assert_ne!(texture.noise(0.2, 0.4), other.noise(0.2, 0.4));
+        // With no amount, the background is its gradient.
+        let plain = Background::uniform([0.2, 0.4, 0.6]);
+        let faint = Background {
+            texture: Some(Texture {
+                amount: 0.0,
+                ..texture
+            }),
+            ..plain
+        };
+        assert_eq!(faint.at(0.1, 0.2), plain.at(0.1, 0.2));
+        let strong = Background {
+            texture: Some(texture),
+            ..plain
+        };
+        assert_ne!(strong.at(0.1, 0.2), plain.at(0.1, 0.2));
     }
 }
