@@ -6,11 +6,14 @@
 # paired lesson and the supervised bound on synthetic cars (full-circle azimuth), calibrated by the
 # rotation alignment, reported by median geodesic error and Acc@pi/6.
 #
-#   scripts/reproduce.sh [--category head|car] [--seeds 0,1,2] [--jobs 2] [--steps 6000]
+#   scripts/reproduce.sh [--category head|car] [--domain a|b] [--seeds 0,1,2] [--jobs 2] [--steps 6000]
 #       [--supervised-minutes 45] [--preset P] [--methods a,b] [--extra 'JSON-MEMBERS']
 #       [--work DIR] [--data-work DIR] [--train-n 20000] [--test-n 1000] [--data-seed 0]
 #       [--checkpoint-every 1000] [--report docs|none]
 #
+#   --domain      heads only: the collections' renderer (`synth --domain`, docs/synthetic-data.md);
+#                 b's default work folder is target/reproduce-b, and its report goes there
+#                 (scripts/reproduce-domains.sh reports it)
 #   --seeds       each method is trained once per seed (`train --seed K`, `supervise --seed K`)
 #   --jobs        runs at a time: 2 runs side by side with one core each (a queue: a new run starts
 #                 as soon as one ends), or 1 run at a time on 2 threads
@@ -50,6 +53,7 @@
 set -euo pipefail
 
 category=head
+domain=a
 seeds=0,1,2
 jobs=2
 steps=6000
@@ -67,6 +71,7 @@ report_to=docs
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --category) category=$2; shift 2 ;;
+        --domain) domain=$2; shift 2 ;;
         --seeds) seeds=$2; shift 2 ;;
         --jobs) jobs=$2; shift 2 ;;
         --steps) steps=$2; shift 2 ;;
@@ -91,6 +96,10 @@ done
 [[ $steps =~ ^[1-9][0-9]*$ ]] || { echo "--steps must be a positive integer, got $steps" >&2; exit 2; }
 [[ $seeds =~ ^[0-9]+(,[0-9]+)*$ ]] || { echo "--seeds must be like 0,1,2, got $seeds" >&2; exit 2; }
 [[ $report_to == docs || $report_to == none ]] || { echo "--report must be docs or none, got $report_to" >&2; exit 2; }
+[[ $domain == a || $domain == b ]] || { echo "--domain must be a or b, got $domain" >&2; exit 2; }
+[[ $domain == a || $category == head ]] || { echo "--domain b exists for heads only" >&2; exit 2; }
+# Domain B's results belong to the domains report, not docs/results.md.
+[[ $domain == a ]] || report_to=none
 IFS=, read -r -a seed_list <<< "$seeds"
 # These small networks gain little from a second thread: two single-threaded runs side by side do
 # nearly twice the steps of one run on two cores.
@@ -98,6 +107,7 @@ threads=$((jobs >= 2 ? 1 : 2))
 case "$category" in
     head)
         default_work=target/reproduce
+        [[ $domain == a ]] || default_work=target/reproduce-$domain
         all_methods=(full no-imc no-imc-sym supervised)
         calibration=linear
         report=results
@@ -183,12 +193,12 @@ data=$data_work
 mkdir -p "$data"
 if [[ ! -f $data/train/labels.csv ]]; then
     rm -rf "$data/train"
-    run "$bin/ssv-train" synth --category $category --n "$train_n" --size 64 \
+    run "$bin/ssv-train" synth --category $category --domain $domain --n "$train_n" --size 64 \
         --seed $((data_seed + 1)) --out "$data/train"
 fi
 if [[ ! -f $data/test/labels.csv ]]; then
     rm -rf "$data/test"
-    run "$bin/ssv-train" synth --category $category --n "$test_n" --size 64 \
+    run "$bin/ssv-train" synth --category $category --domain $domain --n "$test_n" --size 64 \
         --seed $((data_seed + 2)) --out "$data/test"
 fi
 
