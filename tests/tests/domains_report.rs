@@ -169,3 +169,24 @@ fn the_rows_the_verdicts_and_a_rerun() {
     assert_eq!(second.matches(END).count(), 1);
     assert!(second.starts_with("# "), "{second}");
 }
+
+#[test]
+fn a_hand_written_file_keeps_its_title_and_text_below_the_section() {
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("results-domains.md");
+    folders(dir.path(), [15.0, 16.0]);
+    let old = "# Across domains\n\nMeasured by hand first.\n\n## Is B a second domain?\n\nYes.\n";
+    fs::write(&report, old).unwrap();
+    write_report(dir.path(), &report);
+    let text = fs::read_to_string(&report).unwrap();
+    assert!(
+        text.starts_with("# Across domains\n\n<!-- generated"),
+        "{text}"
+    );
+    assert_eq!(text.matches("\n# ").count() + 1, 1, "one title: {text}");
+    let end = text.find(END).expect("the end marker");
+    assert!(
+        text[end..].ends_with("Measured by hand first.\n\n## Is B a second domain?\n\nYes.\n"),
+        "{text}"
+    );
+}
