@@ -306,14 +306,17 @@ def runs_table(work: pathlib.Path, methods: list, seeds: list) -> list:
             continue
         for s in seeds:
             run = run_dir(work, key, s)
-            if not run.exists():
-                continue
-            n, secs, cpus = cpu_record(run)
-            state = "" if (run / "done").exists() else " (unfinished)"
-            out.append(f"| {label} | {s} | {steps_of(run)}{state} | {secs} | {n} "
-                       f"| {'; '.join(cpus) or '-'} |")
+            if run.exists():
+                out.append(run_line(label, s, run))
     out.append("")
     return out
+
+
+def run_line(label: str, seed: int, run: pathlib.Path) -> str:
+    """A runs-table row: the run's steps (marked if unfinished), wall seconds, invocations, CPUs."""
+    n, secs, cpus = cpu_record(run)
+    state = "" if (run / "done").exists() else " (unfinished)"
+    return f"| {label} | {seed} | {steps_of(run)}{state} | {secs} | {n} | {'; '.join(cpus) or '-'} |"
 
 
 def merge(generated: str, existing: str) -> str:
