@@ -216,6 +216,11 @@ impl SmoothHeadStyle {
         }
     }
 
+    /// The hair on the scalp and the long hair behind it: one material.
+    fn hair_material(&self) -> Material {
+        Material::shiny(self.hair, 0.15, 8.0)
+    }
+
     /// The hairline's `theta` at `phi`, through its values at the front, the sides and the back.
     fn hair_edge(&self, phi: f64) -> Option<f64> {
         let [front, side, back] = self.hairline?;
@@ -278,9 +283,8 @@ impl SmoothHeadStyle {
         let (h, v) = (wrap(phi), theta - FRAC_PI_2);
         let (eh, ev) = self.eye;
         let skin = Material::shiny(self.skin, 0.12, 10.0);
-        let hair = Material::shiny(self.hair, 0.15, 8.0);
         if self.hair_edge(phi).is_some_and(|edge| theta < edge) {
-            return hair;
+            return self.hair_material();
         }
         let side = h.abs();
         let (dh, dv) = ((side - eh) * v.cos(), v - ev);
@@ -350,7 +354,7 @@ impl SmoothHeadStyle {
         let mut mesh = head;
         let s = self.semi_axes;
         let none = Matrix3::identity();
-        let hair = Material::shiny(self.hair, 0.15, 8.0);
+        let hair = self.hair_material();
         if self.long_hair {
             mesh.extend(&ellipsoid(
                 Vec3::new(0.0, 0.50, 0.28 * s.z),
