@@ -32,6 +32,8 @@ impl fmt::Display for ImageErrorKind {
     }
 }
 
+/// Every error of the library's public functions. Each names what it is about: the file when
+/// there is one, else the input.
 #[derive(Debug, thiserror::Error)]
 pub enum InferError {
     /// The checkpoint could not be read or does not match its config (the error names the file).
@@ -50,9 +52,24 @@ pub enum InferError {
         kind: ImageErrorKind,
         detail: String,
     },
+    /// A checkpoint in memory holds no viewpoint network that can be built.
+    #[error("cannot build the viewpoint network: {0}")]
+    Network(candle_core::Error),
     /// The image was read but V failed on it (or on its batch).
     #[error("{path}: prediction failed: {detail}")]
     Prediction { path: PathBuf, detail: String },
+    /// An in-memory image, buffer or tensor that V cannot take: the wrong size or shape.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// V failed on an in-memory image or batch.
+    #[error("prediction failed: {0}")]
+    Inference(candle_core::Error),
+}
+
+impl From<candle_core::Error> for InferError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Inference(e)
+    }
 }
 
 impl From<CheckpointError> for InferError {

@@ -15,21 +15,22 @@
 //! # Ok(()) }
 //! ```
 //!
-//! The `ssv-infer` binary (`src/main.rs`) is a thin command line over this library.
+//! Every public function returns [`InferError`], which names the file (or the input) it is
+//! about. [`Predictor`] is `Send + Sync`: load it once and share it between threads.
+//!
+//! The `ssv-infer` binary (`src/main.rs`) is a thin command line over this library, built from
+//! the [`cli`] module of the default `cli` feature. An application that embeds the predictor
+//! depends on `ssv-infer` with `default-features = false`, which leaves out the command line's
+//! argument parsing, progress bars and allocator; `examples/embed.rs` shows it end to end.
 //!
 //! An application should set `RAYON_NUM_THREADS` (or call
-//! [`threads::pin_rayon_thread_count`] first thing in `main`): without it candle re-reads
-//! `/proc/cpuinfo` on every matrix product, about 40 us each, a few per prediction.
+//! [`threads::pin_rayon_thread_count`] first thing in `main`): without it candle counts the
+//! cores anew, from `/proc/cpuinfo`, on every matrix product (docs/performance.md).
 
-#[cfg(feature = "mimalloc")]
-pub mod allocator;
-pub mod bench;
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod error;
-pub mod info;
 pub mod inputs;
-pub mod macs;
-pub mod output;
-pub mod overlay;
 pub mod pipeline;
 pub mod predictor;
 pub mod preprocess;

@@ -19,11 +19,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use ssv_core::config::PRESETS;
 use ssv_core::{Checkpoint, ModelConfig};
-use ssv_infer::info::ModelInfo;
-use ssv_infer::output::{Format, RecordWriter};
-use ssv_infer::{bench, inputs, overlay, pipeline, Predictor};
+use ssv_infer::cli::info::ModelInfo;
+use ssv_infer::cli::output::{Format, RecordWriter};
+use ssv_infer::cli::{bench, overlay};
+use ssv_infer::{inputs, pipeline, Predictor};
 
-// See `ssv_infer::allocator` for why and what it measured.
+// See `ssv_infer::cli::allocator` for why and what it measured.
 #[cfg(feature = "mimalloc")]
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -104,7 +105,7 @@ struct BenchArgs {
 
 fn main() -> ExitCode {
     #[cfg(feature = "mimalloc")]
-    ssv_infer::allocator::keep_freed_memory();
+    ssv_infer::cli::allocator::keep_freed_memory();
     let cli = Cli::parse();
     if let Some(n) = cli.threads {
         // candle sizes its gemm and conv work by RAYON_NUM_THREADS; the pool runs it. Both

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Device, Tensor};
 use image::{DynamicImage, RgbImage};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -13,6 +13,8 @@ use ssv_core::{Calibration, Checkpoint, ModelConfig, VOutput, Viewpoint, Viewpoi
 
 use crate::error::InferError;
 use crate::preprocess;
+
+type Result<T> = std::result::Result<T, InferError>;
 
 /// One angle's raw head outputs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -36,6 +38,18 @@ pub struct HeadOutputs {
 }
 
 /// One image's prediction.
+///
+/// ```
+/// # fn main() -> Result<(), ssv_infer::InferError> {
+/// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors")?;
+/// # let image = ssv_infer::preprocess::load_image("assets/samples/00000.png")?;
+/// let prediction = predictor.predict(&image)?;
+/// // The bundled model is calibrated: `viewpoint` is the calibrated one.
+/// assert_eq!(prediction.viewpoint(), prediction.calibrated.unwrap());
+/// let [azimuth, elevation, tilt] = prediction.viewpoint().to_deg();
+/// assert!(azimuth.abs() <= 180.0 && elevation.abs() <= 90.0 && tilt.abs() <= 180.0);
+/// # Ok(()) }
+/// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Prediction {
     /// Decoded from V's heads, in V's own frame.
@@ -52,7 +66,29 @@ impl Prediction {
     }
 }
 
-/// A loaded viewpoint network with its calibration.
+/// A loaded viewpoint network with its calibration: load it once, then predict from any
+/// number of threads (it is `Send + Sync`, and prediction takes `&self`).
+///
+/// ```
+/// # fn main() -> Result<(), ssv_infer::InferError> {
+/// use ssv_infer::{preprocess::load_image, Predictor};
+///
+/// let predictor = Predictor::load("assets/heads-mini.safetensors")?;
+/// let image = load_image("assets/samples/00000.png")?;
+/// let [azimuth, elevation, tilt] = predictor.predict(&image)?.viewpoint().to_deg();
+/// println!("azimuth {azimuth:.1}, elevation {elevation:.1}, tilt {tilt:.1}");
+///
+/// // A raw RGB buffer, as a camera hands it over, predicts as the same image does.
+/// let rgb = image.to_rgb8();
+/// let from_buffer = predictor.predict_rgb8(rgb.as_raw(), rgb.width(), rgb.height())?;
+/// assert_eq!(from_buffer, predictor.predict(&image)?);
+/// # Ok(()) }
+/// ```
+///
+/// The work runs on rayon's current pool, so `pool.install(|| predictor.predict(&image))`
+/// bounds the threads one prediction uses without an environment variable. candle still
+/// sizes its matrix products by `RAYON_NUM_THREADS` (or the core count), read on each call:
+/// see [`crate::threads`].
 #[derive(Debug, Clone)]
 pub struct Predictor {
     net: ViewpointNet,
@@ -63,25 +99,35 @@ pub struct Predictor {
 
 impl Predictor {
     /// Loads a checkpoint (ssv-rs or the released VPNet weights) onto the CPU.
-    pub fn load(path: impl AsRef<Path>) -> std::result::Result<Self, InferError> {
+    ///
+    /// ```
+    /// let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// assert_eq!(predictor.resolution(), 32);
+    /// let missing = ssv_infer::Predictor::load("no-such-model.safetensors").unwrap_err();
+    /// assert!(missing.to_string().contains("no-such-model.safetensors"));
+    /// ```
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         Self::load_on(path, &Device::Cpu)
     }
 
-    /// As [`Self::load`] onto `device`.
-    pub fn load_on(
-        path: impl AsRef<Path>,
-        device: &Device,
-    ) -> std::result::Result<Self, InferError> {
+    /// As [`Self::load`] onto `device` (a CUDA device with the `cuda` feature).
+    pub fn load_on(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let path = path.as_ref();
-        Self::from_checkpoint(Checkpoint::load(path, device)?).map_err(|source| InferError::Model {
-            path: path.into(),
-            source,
+        Self::from_checkpoint(Checkpoint::load(path, device)?).map_err(|e| match e {
+            InferError::Network(source) => InferError::Model {
+                path: path.into(),
+                source,
+            },
+            other => other,
         })
     }
 
     /// Builds V from a checkpoint's `v.` tensors, on the device they live on.
     pub fn from_checkpoint(checkpoint: Checkpoint) -> Result<Self> {
-        let net = checkpoint.viewpoint_net()?.freeze()?;
+        let net = checkpoint
+            .viewpoint_net()
+            .and_then(|net| net.freeze())
+            .map_err(InferError::Network)?;
         let device = checkpoint
             .tensors
             .values()
@@ -95,14 +141,17 @@ impl Predictor {
         })
     }
 
+    /// The networks' configuration the checkpoint was saved with (its preset and sizes).
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
 
+    /// The calibration stored in the checkpoint (`ssv-train calibrate`), if any.
     pub fn calibration(&self) -> Option<&Calibration> {
         self.calibration.as_ref()
     }
 
+    /// Where V's weights live.
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -117,15 +166,42 @@ impl Predictor {
         preprocess::prepare(image, self.resolution())
     }
 
+    /// The viewpoint of the object in `image`, any size and colour type: its centre square is
+    /// resized to V's resolution (see [`preprocess`]).
     pub fn predict(&self, image: &DynamicImage) -> Result<Prediction> {
         let mut predictions = self.predict_batch(std::slice::from_ref(image))?;
         predictions
             .pop()
-            .ok_or_else(|| candle_core::Error::Msg("V returned no prediction".into()))
+            .ok_or_else(|| InferError::Input("V returned no prediction".into()))
+    }
+
+    /// As [`Self::predict`] for a tightly packed 8-bit RGB buffer, row by row (`width * height
+    /// * 3` bytes), the layout cameras and GUI toolkits hand over.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// let grey = vec![128u8; 40 * 30 * 3];
+    /// assert!(predictor.predict_rgb8(&grey, 40, 30).is_ok());
+    /// let err = predictor.predict_rgb8(&grey, 40, 40).unwrap_err();
+    /// assert!(err.to_string().contains("got 3600"), "{err}");
+    /// ```
+    pub fn predict_rgb8(&self, data: &[u8], width: u32, height: u32) -> Result<Prediction> {
+        let expected = width as usize * height as usize * 3;
+        if data.len() != expected {
+            return Err(InferError::Input(format!(
+                "an RGB buffer of {width}x{height} pixels holds {expected} bytes, got {}",
+                data.len()
+            )));
+        }
+        let image = RgbImage::from_raw(width, height, data.to_vec()).ok_or_else(|| {
+            InferError::Input(format!("cannot read a {width}x{height} RGB buffer"))
+        })?;
+        self.predict(&DynamicImage::ImageRgb8(image))
     }
 
     /// Predicts a batch at once; preprocessing runs in parallel. Each image's prediction is
-    /// the same as alone (V's inference graph is batch-invariant).
+    /// the same as alone up to float rounding: V's inference graph is batch-invariant, and the
+    /// convolution kernels it picks depend on the batch size.
     pub fn predict_batch(&self, images: &[DynamicImage]) -> Result<Vec<Prediction>> {
         let prepared = images
             .par_iter()
@@ -141,11 +217,11 @@ impl Predictor {
         }
         let r = self.resolution();
         if let Some(bad) = images.iter().find(|i| i.dimensions() != (r, r)) {
-            candle_core::bail!(
+            return Err(InferError::Input(format!(
                 "prepared images must be {r}x{r}, got {}x{}",
                 bad.width(),
                 bad.height()
-            );
+            )));
         }
         self.predict_tensor(&preprocess::to_tensor(images, &self.device)?)
     }
@@ -153,10 +229,10 @@ impl Predictor {
     /// Predicts on a (B, 3, R, R) tensor of values in [-1, 1].
     pub fn predict_tensor(&self, images: &Tensor) -> Result<Vec<Prediction>> {
         let out = self.net.predict(images)?;
-        self.decode(&out)
+        Ok(self.decode(&out)?)
     }
 
-    fn decode(&self, out: &VOutput) -> Result<Vec<Prediction>> {
+    fn decode(&self, out: &VOutput) -> candle_core::Result<Vec<Prediction>> {
         let raw = out.heads.decode()?;
         let score = out.score.to_vec1::<f32>()?;
         let style = out.style.to_vec2::<f32>()?;
@@ -195,7 +271,7 @@ impl Predictor {
     }
 }
 
-fn angle_outputs(head: &AngleHead) -> Result<Vec<AngleOutputs>> {
+fn angle_outputs(head: &AngleHead) -> candle_core::Result<Vec<AngleOutputs>> {
     let log_ccss = head.log_ccss.to_vec2::<f32>()?;
     let sign = head.sign_logits.to_vec2::<f32>()?;
     log_ccss

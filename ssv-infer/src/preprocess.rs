@@ -19,7 +19,7 @@ use std::borrow::Cow;
 use std::io::Cursor;
 use std::path::Path;
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
 use image::metadata::Orientation;
 use image::{
@@ -167,10 +167,12 @@ pub fn centre_square(width: u32, height: u32) -> (u32, u32, u32) {
 }
 
 /// Steps 1-3 of the module doc: the 8-bit RGB image V sees, `resolution` pixels square.
-pub fn prepare(image: &DynamicImage, resolution: u32) -> Result<RgbImage> {
+pub fn prepare(image: &DynamicImage, resolution: u32) -> std::result::Result<RgbImage, InferError> {
     let (width, height) = image.dimensions();
     if width == 0 || height == 0 || resolution == 0 {
-        candle_core::bail!("cannot prepare a {width}x{height} image at {resolution} px");
+        return Err(InferError::Input(format!(
+            "cannot prepare a {width}x{height} image at {resolution} px"
+        )));
     }
     let (x, y, side) = centre_square(width, height);
     let square = match width == height {
@@ -201,17 +203,17 @@ pub fn to_rgb8_over_black(image: &DynamicImage) -> RgbImage {
 }
 
 /// Step 4: a batch of equally sized RGB images as a (B, 3, H, W) f32 tensor in [-1, 1].
-pub fn to_tensor(images: &[RgbImage], device: &Device) -> Result<Tensor> {
+pub fn to_tensor(images: &[RgbImage], device: &Device) -> std::result::Result<Tensor, InferError> {
     let Some(first) = images.first() else {
-        candle_core::bail!("to_tensor: no images")
+        return Err(InferError::Input("to_tensor: no images".into()));
     };
     let (width, height) = first.dimensions();
     if let Some(other) = images.iter().find(|i| i.dimensions() != (width, height)) {
-        candle_core::bail!(
+        return Err(InferError::Input(format!(
             "to_tensor: images differ in size ({width}x{height} and {}x{})",
             other.width(),
             other.height()
-        );
+        )));
     }
     // rounded once from f64, so every value is the f32 nearest to x / 127.5 - 1
     let scaled: [f32; 256] = std::array::from_fn(|x| (x as f64 / 127.5 - 1.0) as f32);
@@ -227,11 +229,11 @@ pub fn to_tensor(images: &[RgbImage], device: &Device) -> Result<Tensor> {
             );
         }
     }
-    Tensor::from_vec(
+    Ok(Tensor::from_vec(
         data,
         (images.len(), 3, height as usize, width as usize),
         device,
-    )
+    )?)
 }
 
 #[cfg(test)]

@@ -2,12 +2,11 @@
 //! `main`.
 //!
 //! candle asks for its thread count on every matrix product (`candle_core::utils::
-//! get_num_threads`). Without `RAYON_NUM_THREADS` it recounts the physical cores each time,
-//! by reading and parsing `/proc/cpuinfo` (`num_cpus::get_physical`): about 40 us per call on
-//! this project's 2-core machine, on the calling thread while the pool waits, and about a
-//! hundred calls per `mini` training iteration (2377 opens of `/proc/cpuinfo` in one
-//! `ssv-train bench --preset mini --repeats 3`, none with the variable set). Setting it made
-//! the `mini` iteration 11% faster (0.336-0.359 -> 0.304-0.317 s, 3 alternating rounds).
+//! get_num_threads`). Without `RAYON_NUM_THREADS` it counts the physical cores anew each time,
+//! by reading `/proc/cpuinfo`, on the calling thread while the pool waits: a cost a training
+//! iteration notices (docs/performance.md, "Threads"). candle has no other way to be told the
+//! count. The number of threads that run is rayon's: the global pool, or the pool a caller
+//! installs (`rayon::ThreadPool::install`).
 
 use std::ffi::OsString;
 

@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use image::{DynamicImage, Rgb, RgbImage, Rgba, RgbaImage};
 use ssv_core::calibration::{CalibrationMap, LinearMap};
 use ssv_core::{Calibration, ModelConfig};
-use ssv_infer::bench::random_checkpoint;
+use ssv_infer::cli::bench::random_checkpoint;
 use ssv_infer::inputs::Input;
 use ssv_infer::predictor::AngleOutputs;
 use ssv_infer::{pipeline, InferError, Prediction, Predictor};
@@ -244,4 +244,46 @@ fn the_pipeline_keeps_input_order_and_reports_each_failure_in_place() {
             (got, want) => panic!("input {i}: got {got:?}, expected {want:?}"),
         }
     }
+}
+
+#[test]
+fn a_raw_rgb_buffer_predicts_as_its_image_and_a_wrong_length_is_refused() {
+    let predictor = tiny();
+    let image = noise(48, 36, 9);
+    let from_buffer = predictor
+        .predict_rgb8(image.as_raw(), image.width(), image.height())
+        .unwrap();
+    assert_eq!(
+        from_buffer,
+        predictor
+            .predict(&DynamicImage::ImageRgb8(image.clone()))
+            .unwrap()
+    );
+    for (w, h) in [(48, 37), (47, 36), (0, 36)] {
+        let err = predictor.predict_rgb8(image.as_raw(), w, h).unwrap_err();
+        assert!(matches!(err, InferError::Input(_)), "{w}x{h}: {err:?}");
+        assert!(err.to_string().contains(&format!("{w}x{h}")), "{err}");
+    }
+}
+
+#[test]
+fn one_predictor_serves_several_threads_at_once() {
+    fn send_and_sync<T: Send + Sync>(_: &T) {}
+    let predictor = tiny();
+    send_and_sync(&predictor);
+    let images: Vec<DynamicImage> = (0..4)
+        .map(|i| DynamicImage::ImageRgb8(noise(32, 32, 20 + i)))
+        .collect();
+    let alone: Vec<Prediction> = images
+        .iter()
+        .map(|i| predictor.predict(i).unwrap())
+        .collect();
+    let together: Vec<Prediction> = std::thread::scope(|s| {
+        let handles: Vec<_> = images
+            .iter()
+            .map(|image| s.spawn(|| predictor.predict(image).unwrap()))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(alone, together);
 }

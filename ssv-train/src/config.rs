@@ -32,8 +32,8 @@ pub struct TrainConfig {
     pub perceptual: PerceptualConfig,
     /// Lazy regularisation (Karras et al., StyleGAN2, 2020): the critic's penalty (WGAN-GP or
     /// R1, see [`AdversarialConfig`]) on every k-th V step only, weighted k times, so that its
-    /// average pull is unchanged. 1, the paper's way, computes it every step; the penalty is
-    /// about a third of a CPU iteration.
+    /// average pull is unchanged. 1, the paper's way, computes it every step; the penalty is a
+    /// large part of a CPU iteration (docs/performance.md).
     pub gradient_penalty_every: u64,
     /// Moves the synthetic images V learns viewpoints from in `L_sv` by up to this fraction of
     /// their width ([`crate::sampling::shift`]; 0: off, the paper's way). Not in the paper: it

@@ -34,6 +34,8 @@ pub enum TrainError {
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
+    Infer(#[from] ssv_infer::InferError),
+    #[error(transparent)]
     Labels(#[from] LabelsError),
     #[error("calibration: {0}")]
     Fit(#[from] FitError),

@@ -8,7 +8,7 @@
 //! are applied by the trainer so that every term can be logged on its own scale.
 
 use candle_core::{Result, Tensor, Var};
-use ssv_core::layers::{conv2d, fused};
+use ssv_core::double_backward;
 use ssv_core::viewpoint::{viewpoint_loss, ViewpointTargets};
 use ssv_core::{VOutput, ViewpointNet};
 
@@ -61,9 +61,8 @@ pub fn l_dis(
 }
 
 /// WGAN-GP's penalty (Gulrajani et al. 2017): its gradient with respect to V's weights goes
-/// through `grad_x c`, a double backward; this needs `CANDLE_GRAD_DO_NOT_DETACH=1` (set by the
-/// workspace's `.cargo/config.toml` and by the `ssv-train` binary) or it is silently wrong.
-/// Its inner backward runs through [`differentiable_input_gradient`].
+/// through `grad_x c`, a double backward, whose inner backward
+/// [`ssv_core::double_backward::input_gradient`] sets up and checks.
 pub fn gradient_penalty(
     v: &ViewpointNet,
     real: &Tensor,
@@ -80,7 +79,7 @@ pub fn gradient_penalty(
 /// R1 (Mescheder et al. 2018): `mean ||grad_x c(x)||^2` over real images `x`, the penalty of
 /// StyleGAN2's logistic game (weighted `gamma / 2` by the trainer). Like
 /// [`gradient_penalty`], its weight gradient is a double backward through
-/// [`differentiable_input_gradient`].
+/// [`ssv_core::double_backward::input_gradient`].
 pub fn r1_penalty(v: &ViewpointNet, real: &Tensor) -> Result<Tensor> {
     critic_input_gradient_sq_norms(v, &real.detach())?.mean_all()
 }
@@ -89,7 +88,7 @@ pub fn r1_penalty(v: &ViewpointNet, real: &Tensor) -> Result<Tensor> {
 fn critic_input_gradient_sq_norms(v: &ViewpointNet, x: &Tensor) -> Result<Tensor> {
     let x = Var::from_tensor(x)?;
     let score = v.forward(x.as_tensor())?.score;
-    let grad = differentiable_input_gradient(&score.sum_all()?, x.as_tensor())?;
+    let grad = double_backward::input_gradient(&score.sum_all()?, x.as_tensor())?;
     grad.sqr()?.flatten_from(1)?.sum(1)
 }
 
@@ -109,50 +108,6 @@ pub fn l_dis_logistic(c_real: &Tensor, c_fake: &Tensor) -> Result<Tensor> {
 /// where the critic confidently rejects S's images, unlike the minimax `-softplus(c)`.
 pub fn l_adv_logistic(c_fake: &Tensor) -> Result<Tensor> {
     softplus(&c_fake.neg()?)?.mean_all()
-}
-
-/// The gradient of `loss` with respect to `input`, keeping its own graph so that it can be
-/// differentiated again (the penalty's `grad_x c`); V's fused instance norm + leaky ReLU builds its gradient
-/// from composed ops here ([`fused::with_differentiable_gradients`]).
-///
-/// candle reads `CANDLE_GRAD_DO_NOT_DETACH` once per thread, at that thread's first backward.
-/// This backward runs on a fresh thread, which reads it here: with it set (the binary and the
-/// workspace's `.cargo/config.toml` set it) the gradients stay differentiable whatever the
-/// calling thread latched. The caller's own backward passes may then detach (see
-/// [`detach_backward_on_this_thread`]).
-///
-/// Only `input`'s gradient is returned: the convolutions skip their weight gradients here
-/// ([`conv2d::with_input_gradients_only`]), a third of this backward's convolution work.
-pub fn differentiable_input_gradient(loss: &Tensor, input: &Tensor) -> Result<Tensor> {
-    let grads = std::thread::scope(|s| {
-        s.spawn(|| {
-            fused::with_differentiable_gradients(|| {
-                conv2d::with_input_gradients_only(|| loss.backward())
-            })
-        })
-        .join()
-        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
-    })?;
-    match grads.get(input) {
-        Some(grad) => Ok(grad.clone()),
-        None => candle_core::bail!("the loss does not depend on the input"),
-    }
-}
-
-/// Latches candle's detaching backward on the calling thread: its later backward passes keep no
-/// graph of the backward pass itself. Call it before `CANDLE_GRAD_DO_NOT_DETACH` is set (it
-/// has no effect on a thread that already ran a backward, or while the variable is set).
-///
-/// With the variable set, every intermediate gradient of a backward pass holds its op and
-/// inputs, so the whole backward graph stays alive until the gradients are dropped: at batch 8
-/// on the small preset `ssv-train bench` peaked at 10.9 GB resident with every backward
-/// keeping its graph and at 3.0 GB with only the penalty's inner one keeping it. Only
-/// [`gradient_penalty`]'s inner backward needs its graph, and it runs on its own thread
-/// ([`differentiable_input_gradient`]).
-pub fn detach_backward_on_this_thread() -> Result<()> {
-    let x = Var::new(&[1f32], &candle_core::Device::Cpu)?;
-    x.as_tensor().sqr()?.sum_all()?.backward()?;
-    Ok(())
 }
 
 /// Mean squared error between two style codes (B, style_dim).

@@ -25,7 +25,7 @@ use ssv_train::supervised::{self, Budget, LabeledImages, SupervisedConfig};
 
 // Training allocates and frees large tensors at a high rate: with memory going back to the OS
 // on free, zeroing fresh pages took about half the CPU time of a `small` step. See
-// `ssv_infer::allocator`.
+// `ssv_infer::cli::allocator`.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -339,30 +339,17 @@ fn preset(name: &str) -> Result<ModelConfig> {
 }
 
 fn main() -> ExitCode {
-    ssv_infer::allocator::keep_freed_memory();
+    ssv_infer::cli::allocator::keep_freed_memory();
     ssv_infer::threads::pin_rayon_thread_count();
     // candle runs element-wise ops (> 64K elements) on its own spin-waiting thread pool, sized
-    // by this variable and read when the pool starts, at the first such op. On this project's
-    // 2-core machines the training graph's many element-wise ops are memory-bound, and the
-    // calling thread spins until the other core's chunk is done (perf: 35% of a step in
-    // `BarrierGuard::drop` and the spinning worker, under load). One thread for them, with the
-    // other core busy (load 4-8): 1.6x faster iterations, 2-3.5x faster V and gradient-penalty
-    // steps (`bench --preset small`, medians of 3 alternated runs); on a near-idle machine the
-    // parts were within noise of two threads. Matrix products and convolutions keep using
-    // every core (rayon). An explicit setting wins.
+    // by this variable when the pool starts. The training graph's element-wise ops are
+    // memory-bound, and with the other cores busy the calling thread spins until their chunks
+    // are done; one thread for them is faster under load and level when idle
+    // (docs/performance.md, "Threads"). Matrix products and convolutions keep using every core
+    // (rayon). An explicit setting wins.
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
-    // Read by candle once per thread at its first backward. This thread latches it unset first,
-    // so its parameter-gradient backward passes keep no graph of themselves (peak memory of
-    // `bench --preset small`: 10.9 -> 3.0 GB); the gradient penalty's inner backward runs on a
-    // thread of its own that reads it set: without that it would be silently wrong.
-    std::env::remove_var("CANDLE_GRAD_DO_NOT_DETACH");
-    if let Err(e) = ssv_train::losses::detach_backward_on_this_thread() {
-        eprintln!("error: {}", error_chain(&e));
-        return ExitCode::FAILURE;
-    }
-    std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {

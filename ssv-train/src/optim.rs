@@ -43,8 +43,8 @@ fn update_with_ops(p: &mut Param, g: &Tensor, k: &Coefficients, step: f64) -> Re
 }
 
 /// The same update in one pass over contiguous f32 host memory, element by element with the
-/// roundings of [`update_with_ops`] (tested equal to it, value for value). The ops make about a dozen passes,
-/// each into a fresh tensor: 8.7 ms of a `small` V step for V's 2.9 million weights.
+/// roundings of [`update_with_ops`] (tested equal to it, value for value). The ops make about
+/// a dozen passes, each into a fresh tensor, a measurable part of a V step (docs/performance.md).
 /// Returns false, touching nothing, where the tensors are not contiguous f32 on the CPU.
 fn update_on_host(p: &mut Param, g: &Tensor, k: &Coefficients, step: f64) -> Result<bool> {
     let (shape, device) = (p.var.shape().clone(), p.var.device().clone());

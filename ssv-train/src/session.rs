@@ -68,14 +68,8 @@ pub struct Summary {
 /// Runs training until the budget is spent or `stop` is set. The step that was running when
 /// `stop` was set completes, a checkpoint is written, and the run returns normally.
 pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Result<Summary> {
-    if std::env::var("CANDLE_GRAD_DO_NOT_DETACH").as_deref() != Ok("1") {
-        return Err(TrainError::Config(
-            "CANDLE_GRAD_DO_NOT_DETACH=1 must be set before any backward pass: without it candle \
-             silently drops part of the gradient penalty's double backward (the ssv-train binary \
-             sets it itself)"
-                .into(),
-        ));
-    }
+    // Before the data loader's thread starts: the setup may set an environment variable.
+    ssv_core::double_backward::enable()?;
     if options.steps.is_none() && options.minutes.is_none() {
         return Err(TrainError::Config("give --steps or --minutes".into()));
     }

@@ -165,6 +165,9 @@ impl Trainer {
     ) -> Result<Self> {
         model.validate().map_err(TrainError::Config)?;
         config.validate().map_err(TrainError::Config)?;
+        // The gradient penalties differentiate gradients: set that up (or fail) before any
+        // backward pass on this thread.
+        ssv_core::double_backward::enable()?;
         let Some(s_config) = model.s.clone() else {
             return Err(TrainError::Config(format!(
                 "preset {} has no synthesis network to train",

@@ -134,7 +134,7 @@ pub fn save_gif(path: &Path, frames: &[RgbImage], delay_ms: u32) -> Result<(), V
     let mut bytes = Vec::new();
     {
         // speed 10: the gif crate's recommended quantiser setting; 1 (the default of `new`) is
-        // several times slower for no visible gain on rendered samples
+        // much slower for no visible gain on rendered samples (docs/performance.md)
         let mut encoder = GifEncoder::new_with_speed(&mut bytes, 10);
         encoder.set_repeat(Repeat::Infinite).map_err(encode_error)?;
         let delay = Delay::from_numer_denom_ms(delay_ms, 1);

@@ -4,8 +4,8 @@
 //! calibrated angles. A calibrated V must beat predicting the mean angle.
 //!
 //! The calibration-beats-the-mean check uses the supervised V: at the tiny preset and a few
-//! hundred steps, SSV's own V is still at the mean predictor's error (measured 24.6 against
-//! about 25 degrees after 200 steps), which would make the assertion a coin toss.
+//! hundred steps, SSV's own V is still at the mean predictor's error (docs/performance.md),
+//! which would make the assertion a coin toss.
 
 use std::path::Path;
 use std::process::{Command, Output};

@@ -2,10 +2,10 @@
 //! channel axis (1) of a (B, C, spatial...) map.
 //!
 //! candle's `broadcast_add` records a broadcast whose backward is `sum_keepdim` over
-//! (0, 2, 3...), a strided single-threaded reduction that took about a tenth of a training
-//! iteration. [`channel_sum`] reads each (b, c) plane once, contiguously, with the channels in
-//! parallel; the convolutions add their bias in place (see [`add_in_place`]) and use it for
-//! the bias gradient.
+//! (0, 2, 3...), a strided single-threaded reduction and a visible share of a training
+//! iteration (docs/performance.md). [`channel_sum`] reads each (b, c) plane once,
+//! contiguously, with the channels in parallel; the convolutions add their bias in place (see
+//! [`add_in_place`]) and use it for the bias gradient.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, WithDType};

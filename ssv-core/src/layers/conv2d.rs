@@ -37,7 +37,7 @@ thread_local! {
 /// use is the gradient to the input, such as the gradient penalty's inner one (a third of its
 /// convolution work). Every gradient that is computed is exact, and the result can still be
 /// differentiated with respect to the weights.
-pub fn with_input_gradients_only<R>(backward: impl FnOnce() -> R) -> R {
+pub(crate) fn with_input_gradients_only<R>(backward: impl FnOnce() -> R) -> R {
     with_flag_set(&INPUT_GRADIENTS_ONLY, backward)
 }
 
@@ -444,8 +444,8 @@ impl ConvOp {
     fn run<T: Elem>(&self, g: &Geom, a: &[T], b: &[T]) -> (Vec<T>, Shape) {
         // Called from outside the thread pool, each parallel region below (every gemm, the
         // im2col) would hand its work to the pool and wait: a wake-up and a sleep each time,
-        // which costs small layers up to a fifth of their time. Moving the whole op onto a
-        // worker once turns those regions into plain work-stealing.
+        // which small layers notice (docs/performance.md). Moving the whole op onto a worker
+        // once turns those regions into plain work-stealing.
         rayon::scope(|_| self.run_on_worker(g, a, b))
     }
 
@@ -1013,9 +1013,8 @@ fn per_image<T: Elem>(
 /// [`Conv2dAlgo::Auto`]'s switch, in output pixels over the whole batch. Below it the kh*kw
 /// per-image GEMMs of the implicit path are too thin to pay for their calls, and one GEMM with
 /// K = Cin*kh*kw over all images (using the weight in its own layout) wins; above it the
-/// im2col copy, 1 / (2 Cout) of the work, no longer pays for itself. Measured on V's shapes
-/// (`cargo bench -p ssv-core --bench conv -- algo`): explicit won up to 1024 (16x 8x8,
-/// 1x 32x32), implicit from 2048 on.
+/// im2col copy, 1 / (2 Cout) of the work, no longer pays for itself. The value is where the
+/// two layouts change places on V's shapes (docs/performance.md).
 const EXPLICIT_MAX_COLUMNS: usize = 1024;
 
 /// Calls `f(column offset, input offset, len)` for every contiguous run that im2col copies
@@ -1347,7 +1346,8 @@ pub(super) fn flipped_kernel<T: Elem>(w: &[T], c_out: usize, c_in: usize, taps: 
 
 /// Whether a convolution runs on `gather_gemm`: its output channels fill whole vectors, and
 /// the batch has enough output positions (64) to share out in tiles and to pay for the
-/// transposes. V's final 4x4 convolution (one position per image) ran 2x slower on it.
+/// transposes: V's final 4x4 convolution (one position per image) is slower on it than on
+/// gemm (docs/performance.md).
 fn gathers<T: Elem>(g: &Geom) -> bool {
     T::gathers(g.c_out) && enough_positions(g)
 }
@@ -1358,8 +1358,8 @@ fn enough_positions(g: &Geom) -> bool {
 
 /// dw on `gather_gemm`, vectorised over output channels: every (Cin, kh, kw) tap offset by
 /// every output position of the batch, reduced in registers across the whole batch, where the
-/// direct kernel's dot products over positions end in horizontal sums. Measured on V's and
-/// S's layers (`cargo bench -p ssv-core --bench conv -- wgrad`).
+/// direct kernel's dot products over positions end in horizontal sums, which makes it the
+/// faster of the two on V's and S's layers (docs/performance.md).
 #[cfg(target_arch = "x86_64")]
 fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
     let (src, offsets, bases) = gathered_operands(g, x);
@@ -1481,13 +1481,14 @@ pub(super) mod direct {
     use std::arch::x86_64::*;
 
     /// A tile is ROWS output channels by VECS 16-wide vectors of positions: 24 accumulators,
-    /// and per k, 3 loads and 8 broadcasts for 24 FMAs (measured best of 4x6, 6x4, 8x3, 12x2).
+    /// and per k, 3 loads and 8 broadcasts for 24 FMAs: the fastest of the shapes tried
+    /// (docs/performance.md).
     const ROWS: usize = 8;
     const VECS: usize = 3;
     /// Positions per task: enough tasks to share out at batch 1.
     const CHUNK: usize = 16 * VECS * 4;
-    /// Source rows per slab: 256 channels of a 3x3 kernel. Measured on V's 64x64 layers
-    /// (`cargo bench -p ssv-core --bench conv -- cpu`): 2304 beat 576, 1152 and no slabs.
+    /// Source rows per slab: 256 channels of a 3x3 kernel, the slab size that ran V's 64x64
+    /// layers fastest (docs/performance.md).
     const KC: usize = 256 * 9;
 
     /// (rows, k) -> (rows / ROWS, k, ROWS), zero-padded to whole blocks of rows.
@@ -1617,7 +1618,8 @@ pub(super) mod direct {
         let (full_rows, full_taps) = (rows - rows % DW_ROWS, k - k % DW_TAPS);
         // A block of gradient rows stays in L1 while every block of offsets passes over it:
         // the source is re-read rows / 4 times, where the other order re-read the gradient
-        // 9 Cin / 6 times (measured faster on every V and S layer, `layers3d`/`conv` benches).
+        // 9 Cin / 6 times, so this order is the faster on every V and S layer
+        // (docs/performance.md).
         for r in (0..rows).step_by(DW_ROWS) {
             for kk in (0..k).step_by(DW_TAPS) {
                 // SAFETY: AVX-512 is present, and every read is inside src and g (asserted

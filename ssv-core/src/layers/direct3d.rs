@@ -6,8 +6,8 @@
 //! `z Hp Wp + y Wp + x + ((ci Dp + dz) Hp + dy) Wp + dx`: a per-tap offset plus a base on the
 //! slice's padded-width grid, which is exactly what the 2D direct kernel computes, one output
 //! depth slice at a time. The stacked-taps formulation in `conv3d` builds a (kd Cin)-channel
-//! copy of every volume and permutes it back, which cost about a quarter to three quarters of
-//! the convolution itself on S's 16^3 volumes; this reads the padded volume in place.
+//! copy of every volume and permutes it back, a large part of the convolution's own cost on
+//! S's 16^3 volumes (docs/performance.md); this reads the padded volume in place.
 //!
 //! Forward, input gradient and weight gradient are the partials of one trilinear form, each
 //! a custom op whose backward is expressed through the other two (as in conv2d), so the
@@ -172,8 +172,8 @@ fn pad_volume_into(src: &[f32], [d, h, w]: [usize; 3], p: usize, dst: &mut [f32]
 /// channels fill whole vectors, and, for the forward kernel (which the input gradient also
 /// runs), its rows are too narrow (under 16) to fill the direct kernels' position lanes. The
 /// weight gradient takes it at every size: its dot products over positions finish in
-/// horizontal sums, where the gathered GEMM accumulates across the whole batch in registers
-/// (measured on every S layer: `cargo bench -p ssv-core --bench layers3d -- s-layers`).
+/// horizontal sums, where the gathered GEMM accumulates across the whole batch in registers,
+/// which makes it the faster on every S layer (docs/performance.md).
 fn takes_gather(g: &Geom, kind: Kind) -> bool {
     let narrow = g.out()[2] < 16;
     gather_gemm::supports(g.c_out) && (narrow || matches!(kind, Kind::WeightGrad))

@@ -3,8 +3,8 @@
 //! Other devices and dtypes fall back to the composed ops.
 //!
 //! The pair is differentiable. Its backward is one fused kernel too, whose result is not
-//! differentiable again; inside [`with_differentiable_gradients`] (the WGAN-GP's inner
-//! backward, whose gradients are differentiated once more) the backward is built from composed
+//! differentiable again; inside [`crate::double_backward::differentiable`] (a gradient
+//! penalty's inner backward, whose gradients are differentiated once more) the backward is built from composed
 //! candle ops instead, so that it can itself be differentiated.
 
 use candle_core::backend::BackendStorage;
@@ -30,7 +30,7 @@ thread_local! {
 /// built from composed, differentiable ops: for a gradient that is differentiated again (the
 /// gradient penalty's `grad_x`). Elsewhere the fused backward kernels run, and differentiating
 /// their result fails loudly rather than silently.
-pub fn with_differentiable_gradients<R>(backward: impl FnOnce() -> R) -> R {
+pub(crate) fn with_differentiable_gradients<R>(backward: impl FnOnce() -> R) -> R {
     with_flag_set(&DIFFERENTIABLE, backward)
 }
 
@@ -303,7 +303,7 @@ impl CustomOp3 for AdaInLeakyReluGrad {
 
 /// `(x, grad) -> dx` of [`InstanceNormLeakyRelu`], planes in parallel; not differentiable.
 /// `dx` of [`instance_norm_leaky_relu`] at `x` for the output gradient `g`. Made inside
-/// [`with_differentiable_gradients`] it can be differentiated once more (the gradient
+/// [`crate::double_backward::differentiable`] it can be differentiated once more (the gradient
 /// penalty), by [`InstanceNormLeakyReluGradGrad`]'s fused kernel; otherwise that fails.
 struct InstanceNormLeakyReluGrad {
     differentiable: bool,
@@ -323,7 +323,7 @@ impl CustomOp2 for InstanceNormLeakyReluGrad {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         if !self.differentiable {
             bail!(
-                "{}: made outside with_differentiable_gradients, it cannot be differentiated",
+                "{}: made outside ssv_core::double_backward::differentiable, it cannot be differentiated",
                 self.name()
             )
         }
@@ -817,7 +817,7 @@ mod tests {
     /// `sum(grad_x sum(c * f(x))^2)`, differentiated with respect to `x` once more: the shape
     /// of the WGAN-GP penalty.
     fn penalty_grad(f: fn(&Tensor) -> Result<Tensor>, x: &Var, c: &Tensor) -> Result<Tensor> {
-        let g = with_differentiable_gradients(|| {
+        let g = crate::double_backward::differentiable(|| {
             let loss = f(x.as_tensor())?.mul(c)?.sum_all()?;
             Ok::<_, candle_core::Error>(loss.backward()?.get(x.as_tensor()).unwrap().clone())
         })?;
@@ -839,7 +839,7 @@ mod tests {
             let w =
                 Var::from_tensor(&tensor(&values(n, 25), &shape).to_dtype(dtype).unwrap()).unwrap();
             let c = c.to_dtype(dtype).unwrap();
-            let g = with_differentiable_gradients(|| {
+            let g = crate::double_backward::differentiable(|| {
                 let loss = f(x.as_tensor())?.mul(&c.mul(w.as_tensor())?)?.sum_all()?;
                 Ok::<_, candle_core::Error>(loss.backward()?.get(x.as_tensor()).unwrap().clone())
             })
@@ -866,16 +866,28 @@ mod tests {
         let got = penalty_grad(instance_norm_leaky_relu, &x, &c).unwrap();
         let want = penalty_grad(composed, &x, &c).unwrap();
         assert_close(&flat(&got), &flat(&want), 1e-10, "double backward");
-        // Outside, the fused gradient kernel's result cannot be differentiated: an error, not
-        // a silently missing term (needs CANDLE_GRAD_DO_NOT_DETACH, set for the tests).
-        let loss = instance_norm_leaky_relu(x.as_tensor())
+        // Outside, on a thread that keeps gradients' graphs (started after `penalty_grad` set
+        // them up), the fused gradient kernel's result cannot be differentiated: an error, not
+        // a silently missing term.
+        let refused = std::thread::scope(|s| {
+            s.spawn(|| {
+                let loss = instance_norm_leaky_relu(x.as_tensor())
+                    .unwrap()
+                    .mul(&c)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                let g = loss.backward().unwrap().get(x.as_tensor()).unwrap().clone();
+                assert!(g.track_op(), "the gradient lost its graph");
+                g.sqr().unwrap().sum_all().unwrap().backward().is_err()
+            })
+            .join()
             .unwrap()
-            .mul(&c)
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        let g = loss.backward().unwrap().get(x.as_tensor()).unwrap().clone();
-        assert!(g.sqr().unwrap().sum_all().unwrap().backward().is_err());
+        });
+        assert!(
+            refused,
+            "differentiating the fused gradient outside was not refused"
+        );
     }
 
     #[test]
@@ -983,16 +995,16 @@ mod tests {
         let beta = tensor(&values(4, 43), &[2, 2]);
         let c = tensor(&values(n, 44), &shape);
         let penalty = |fused: bool| {
-            let g = with_differentiable_gradients(|| {
+            let g = crate::double_backward::differentiable(|| {
                 let y = if fused {
-                    adain_leaky_relu(x.as_tensor(), &gamma, &beta)
+                    adain_leaky_relu(x.as_tensor(), &gamma, &beta)?
                 } else {
-                    composed_adain_leaky_relu(x.as_tensor(), &gamma, &beta)
-                }
-                .unwrap();
-                let grads = y.mul(&c).unwrap().sum_all().unwrap().backward().unwrap();
-                grads.get(x.as_tensor()).unwrap().clone()
-            });
+                    composed_adain_leaky_relu(x.as_tensor(), &gamma, &beta)?
+                };
+                let grads = y.mul(&c)?.sum_all()?.backward()?;
+                Ok(grads.get(x.as_tensor()).unwrap().clone())
+            })
+            .unwrap();
             let grads = g.sqr().unwrap().sum_all().unwrap().backward().unwrap();
             flat(grads.get(x.as_tensor()).unwrap())
         };

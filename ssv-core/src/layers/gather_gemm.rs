@@ -32,9 +32,9 @@ pub(super) fn gather_gemm(
     n: usize,
 ) -> Vec<f32> {
     assert!(supports(n), "gather_gemm: {n} output channels");
-    // Per stream step, VECS loads and ROWS broadcasts feed ROWS x VECS fused multiply-adds
-    // (measured on S's layers: 6 x 4 beat 4 and 5 rows; 8 x 2 beat 6, 10 and 12 rows, which
-    // run out of registers for the row pointers).
+    // Per stream step, VECS loads and ROWS broadcasts feed ROWS x VECS fused multiply-adds;
+    // each shape is the fastest tried on S's layers, where more rows run out of registers
+    // for the row pointers (docs/performance.md).
     match n % 64 {
         0 => tiles::<6, 4>(src, fixed, stream, b, n),
         32 => tiles::<8, 2>(src, fixed, stream, b, n),

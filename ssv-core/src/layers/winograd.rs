@@ -30,18 +30,14 @@ const CHUNK_FLOATS: usize = 1 << 22;
 
 /// Below this many output pixels over the batch the GEMMs are too thin (16 columns or fewer
 /// per image at 8x8) and the transformed weights, 16/9 the size of the plain ones, cost more
-/// to stream than the saved multiply-adds gain. Measured on the official V's layers (`cargo
-/// bench -p ssv-core --bench conv -- cpu`): Winograd took 0.97x the CPU time of direct
-/// convolution at 1 x 8x8 (64 pixels), 2.2x at 1 x 4x4, 0.58-0.62x from 256 pixels on (16 x
-/// 4x4, 1 x 16x16 and up).
+/// to stream than the saved multiply-adds gain. The value is where Winograd starts to beat
+/// direct convolution on the official V's layers (docs/performance.md).
 pub const MIN_PIXELS: usize = 256;
 
 /// Whether a layer has the channels for Winograd to pay: the transforms cost O(channels) per
 /// tile against the GEMMs' O(Cin * Cout), and for few channels the scalar transforms and the
-/// narrow, memory-bound GEMMs lose. Measured (`cargo bench -p ssv-core --bench conv -- cpu`,
-/// CPU time against direct convolution): 0.58-0.73x for 256 -> 512 and 512 -> 512, 0.68-0.83x
-/// for 128 -> 256 and 256 -> 256, about 1x for 128 -> 128, 1.1-4x below that (the `small`
-/// preset's 32- and 64-channel layers).
+/// narrow, memory-bound GEMMs lose: with fewer than 128 input or 256 output channels
+/// Winograd gains nothing over direct convolution (docs/performance.md).
 pub fn pays_off_for(c_in: usize, c_out: usize) -> bool {
     c_in >= 128 && c_out >= 256
 }

@@ -1,13 +1,15 @@
-//! The gradient penalty's weight gradients when the calling thread's backward passes detach (as
-//! in the `ssv-train` binary) against an all-differentiable run. One test in its own binary: it
-//! changes the process environment, which no other test thread may read meanwhile.
+//! A library caller that sets nothing up: `Trainer::new` opens the door to gradients of
+//! gradients (`ssv_core::double_backward`), after which the gradient penalty's weight gradients
+//! on the caller's thread, whose own backward passes drop their graphs, equal those of a thread
+//! that keeps every graph. One test in its own binary: it starts from a process environment
+//! without candle's variable, which no other test may have set up meanwhile.
 
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use ssv_core::{ModelConfig, ViewpointNet};
-use ssv_train::losses;
+use ssv_train::{losses, TrainConfig, Trainer};
 
 const CPU: Device = Device::Cpu;
 
@@ -39,10 +41,13 @@ fn penalty_gradients(vars: &VarMap, v: &ViewpointNet) -> (BTreeMap<String, Vec<f
 }
 
 #[test]
-fn penalty_gradients_do_not_depend_on_whether_the_callers_backward_detaches() {
+fn a_trainer_sets_up_exact_penalty_gradients_for_a_caller_that_set_nothing() {
     std::env::remove_var("CANDLE_GRAD_DO_NOT_DETACH");
-    losses::detach_backward_on_this_thread().unwrap();
-    std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+    Trainer::new(ModelConfig::tiny(), TrainConfig::default(), 0, &CPU).unwrap();
+    assert_eq!(
+        std::env::var("CANDLE_GRAD_DO_NOT_DETACH").as_deref(),
+        Ok("1")
+    );
 
     let vars = VarMap::new();
     let v = ViewpointNet::new(
@@ -54,7 +59,10 @@ fn penalty_gradients_do_not_depend_on_whether_the_callers_backward_detaches() {
     // A fresh thread reads the variable set: every backward there keeps its graph.
     let (reference, r_graph) =
         std::thread::scope(|s| s.spawn(|| penalty_gradients(&vars, &v)).join().unwrap());
-    assert!(!d_graph, "this thread's backward did not detach");
+    assert!(
+        !d_graph,
+        "the caller's own backward kept its graph (memory)"
+    );
     assert!(r_graph, "the reference thread's backward detached");
     assert_eq!(
         detached.keys().collect::<Vec<_>>(),

@@ -8,7 +8,7 @@ use ssv_core::checkpoint::{prefix, Origin};
 use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
 use ssv_core::{Calibration, Checkpoint, ModelConfig};
 
-use crate::macs::gmacs_per_image;
+use crate::cli::macs::gmacs_per_image;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelInfo {

@@ -9,14 +9,16 @@
 use std::fmt;
 use std::time::{Duration, Instant};
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::Serialize;
 use ssv_core::checkpoint::prefix;
 use ssv_core::{Checkpoint, ModelConfig, ViewpointNet};
 
-use crate::macs::gmacs_per_image;
-use crate::Predictor;
+use crate::cli::macs::gmacs_per_image;
+use crate::{InferError, Predictor};
+
+type Result<T> = std::result::Result<T, InferError>;
 
 pub const WARMUP_BATCHES: usize = 2;
 pub const MIN_REPEATS: usize = 3;
@@ -58,7 +60,9 @@ pub struct BenchReport {
 /// Times `predictor` on batches of `batch_size` random images for about `duration`.
 pub fn run(predictor: &Predictor, batch_size: usize, duration: Duration) -> Result<BenchReport> {
     if batch_size == 0 {
-        candle_core::bail!("the batch size must be at least 1");
+        return Err(InferError::Input(
+            "the batch size must be at least 1".into(),
+        ));
     }
     let r = predictor.config().v.resolution;
     let images = Tensor::rand(-1f32, 1f32, (batch_size, 3, r, r), predictor.device())?;

@@ -2,18 +2,9 @@
 //! `#[global_allocator] static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;` and call
 //! [`keep_freed_memory`] first thing in `main`.
 //!
-//! glibc's allocator hands large tensor buffers back to the kernel on every free (above 32 MiB
-//! no `mallopt` threshold can stop it: im2col buffers are that big), and touching them again
-//! costs page faults; mimalloc keeps them. Measured on this project's 2-core machine, shared, with
-//! `ssv-infer --threads 1 bench --preset small --batch-size 8 --seconds 1`, 10 alternating runs
-//! of each build, medians (CPU s = the process's CPU time over the batches it ran; --threads 1
-//! keeps rayon's idle spinning out of it):
-//!   glibc               227.4 ms/batch, 0.240 CPU s/batch (0.016 system), 41790 minor faults
-//!   mimalloc as shipped 235.9 ms/batch, 0.284 CPU s/batch (0.046 system),  3780 minor faults
-//!   mimalloc, no purge  226.9 ms/batch, 0.231 CPU s/batch (0.006 system),   338 minor faults
-//! With candle's own (slow) conv the faults are a few percent of the time; the faster the
-//! convolutions get, the larger their share. mimalloc's delayed purging of freed memory costs
-//! more system time than it saves, so it is switched off.
+//! glibc's allocator hands large tensor buffers back to the kernel on every free, and touching
+//! them again costs page faults; mimalloc keeps them. Its delayed purging of freed memory costs
+//! more system time than it saves, so it is switched off (docs/performance.md, "Memory").
 use libmimalloc_sys::{mi_option_set, mi_option_t};
 
 /// `mi_option_purge_delay`: its position in mimalloc's `mi_option_e` (`mimalloc.h`), which
