@@ -179,6 +179,9 @@ fn peak_gflops() -> f64 {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::*;
+        /// # Safety
+        ///
+        /// The CPU must support AVX-512F.
         #[target_feature(enable = "avx512f")]
         unsafe fn chains512(iters: usize) -> f32 {
             let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
@@ -198,6 +201,7 @@ fn peak_gflops() -> f64 {
                 &mut [&mut || {
                     let s: f32 = (0..threads)
                         .into_par_iter()
+                        // SAFETY: AVX-512F was detected just above.
                         .map(|_| unsafe { chains512(iters) })
                         .sum();
                     std::hint::black_box(s);

@@ -1658,6 +1658,13 @@ pub(super) mod direct {
     }
 
     /// One M x N block of [`weight_grad`]: rows r.., offsets `offsets[..N]`, at dw column kk.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must support AVX-512F, and every read it makes must lie inside `src` and `g`:
+    /// for each image `(s, gi)` of `images`, `src[s + offsets[j] ..][..len]` and
+    /// `g[gi + (r + i) * g_rs ..][..len]` for `j < N`, `i < M` (the slices are read through
+    /// raw pointers, unchecked). `dw[(r + i) * k + kk + j]` must be inside `dw`.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     unsafe fn dot_tile<const M: usize, const N: usize>(
@@ -1702,6 +1709,7 @@ pub(super) mod direct {
     struct SharedMut(*mut f32);
     // SAFETY: only used by `correlate`'s tasks, whose writes are disjoint.
     unsafe impl Send for SharedMut {}
+    // SAFETY: as for `Send`: the tasks sharing it write disjoint elements.
     unsafe impl Sync for SharedMut {}
     impl SharedMut {
         fn at(self, offset: usize) -> *mut f32 {
@@ -1714,6 +1722,13 @@ pub(super) mod direct {
     /// Output rows `ys` (each `wo` wide, read from source rows `ws` apart) in tiles of up to
     /// VECS vectors. A tile may span rows: narrow maps (16 wide: S's volume slices, V's 16x16
     /// layers) would otherwise get one vector per tile, 8 accumulators, and wait on loads.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must support AVX-512F. Every source read, `src[offsets[k] + y * ws + x]` for
+    /// `y` in `ys`, `x < wo`, must lie inside `src` (read unchecked), and the `rows` output rows
+    /// at `dst + r * dst_rs`, positions `y * wo + x`, must be writable and touched by no other
+    /// thread.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     unsafe fn rows_span(
@@ -1782,6 +1797,12 @@ pub(super) mod direct {
     /// of the weight feed ROWS * V fused multiply-adds. Vector v reads `src + offset + s_v` and
     /// writes `dst + r * dst_rs + d_v` under its mask, for `vectors[v] = (s_v, d_v, mask)`.
     /// With `accumulate` the tile adds onto what `dst` holds (a later slab of source rows).
+    ///
+    /// # Safety
+    ///
+    /// The CPU must support AVX-512F. For every vector `(s_v, d_v, mask)` and offset `o` of
+    /// `offsets`, the lanes of `mask` at `src + o + s_v` must be readable, and those at
+    /// `dst + r * dst_rs + d_v` for `r < rows` writable and touched by no other thread.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn tile<const V: usize>(

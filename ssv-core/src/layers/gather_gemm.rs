@@ -191,6 +191,12 @@ fn rows_pass<const ROWS: usize, const VECS: usize>(
 /// ROWS x (16 VECS) outputs at `out` (row stride n): per stream step, VECS loads of `b`
 /// (row stride n) and ROWS broadcasts of the gathered source. With `accumulate` the tile adds
 /// onto what `out` holds (a later block of the stream).
+///
+/// # Safety
+///
+/// The CPU must support AVX-512F. For every row `r` and stream step `s`, `src + fixed[r] +
+/// stream[s]` must be readable, and so must the `16 * VECS` floats at `b + s * n`; the `ROWS`
+/// rows of `16 * VECS` floats at `out + r * n` must be writable and touched by no other thread.
 #[target_feature(enable = "avx512f")]
 unsafe fn tile<const ROWS: usize, const VECS: usize>(
     src: *const f32,
@@ -279,6 +285,12 @@ fn transpose_into(src: &[f32], rows: usize, cols: usize, scale: f32, dst: &mut [
 
 /// One 16 x 16 block: `dst[i * dst_rs + j] = scale * src[j * src_rs + i]`, by 32- and 64-bit
 /// interleaves within 128-bit lanes, then two rounds of lane shuffles.
+///
+/// # Safety
+///
+/// The CPU must support AVX-512F; the 16 rows of 16 floats at `src + i * src_rs` must be
+/// readable, and the 16 rows of 16 floats at `dst + i * dst_rs` writable and touched by no
+/// other thread.
 #[target_feature(enable = "avx512f")]
 unsafe fn block16(src: *const f32, src_rs: usize, dst: *mut f32, dst_rs: usize, scale: f32) {
     let s = _mm512_set1_ps(scale);
