@@ -33,27 +33,7 @@ impl VConfig {
     /// normalisations and activations are O(activations) and not counted). With
     /// `skip_first_block` the skipped block is not computed and the stem runs on the pooled image.
     pub fn macs_per_image(&self) -> u64 {
-        let r = self.resolution as u64;
-        let b = |i: usize| self.block_channels[i] as u64;
-        let (mut macs, first) = if self.skip_first_block {
-            ((r / 2).pow(2) * 3 * b(0), 1)
-        } else {
-            (r * r * 3 * self.stem_channels as u64, 0)
-        };
-        let mut in_c = if first == 0 {
-            self.stem_channels as u64
-        } else {
-            b(0)
-        };
-        for i in first..self.block_channels.len() {
-            let side = r >> i;
-            macs += side * side * 9 * (in_c * b(i) + b(i) * b(i));
-            in_c = b(i);
-        }
-        let f = self.final_channels as u64;
-        let h = self.head_channels as u64;
-        macs += 16 * 9 * (in_c + 1) * f + 16 * f * f;
-        macs + f * (1 + self.style_dim as u64) + 3 * (f * h + 6 * h)
+        crate::macs::v_layer_macs(self).iter().map(|l| l.macs).sum()
     }
 }
 

@@ -7,6 +7,7 @@
 
 pub mod double_backward;
 pub mod layers;
+pub mod macs;
 pub mod rotation;
 pub mod viewpoint;
 

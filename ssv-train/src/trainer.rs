@@ -477,12 +477,15 @@ impl Trainer {
                 .get("L_dis.gradient_penalty")
                 .copied()
                 .unwrap_or_default();
-            let l_dis = wass + w.drift * drift + w.gradient_penalty * gp;
+            // As optimised: a lazy penalty counts k times on the steps that compute it.
+            let k = cfg.gradient_penalty_every as f64;
+            let l_dis = wass + w.drift * drift + w.gradient_penalty * k * gp;
             terms.insert("L_dis".into(), l_dis);
         }
         if let Some(logistic) = terms.get("L_dis.logistic") {
             let r1 = terms.get("L_dis.r1").copied().unwrap_or_default();
-            let l_dis = logistic + cfg.adversarial.r1_gamma / 2.0 * r1;
+            let k = cfg.gradient_penalty_every as f64;
+            let l_dis = logistic + cfg.adversarial.r1_gamma / 2.0 * k * r1;
             terms.insert("L_dis".into(), l_dis);
         }
         Ok((loss, terms))

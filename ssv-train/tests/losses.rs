@@ -51,13 +51,24 @@ fn log_sum_exp(xs: [f64; 4]) -> f64 {
 
 #[test]
 fn l_dis_wasserstein_and_drift_by_hand() {
-    let real = Tensor::new(&[1.0f64, 3.0], &CPU).unwrap();
-    let fake = Tensor::new(&[0.5f64, -0.5], &CPU).unwrap();
-    // -mean(real) + mean(fake) = -2 + 0; mean(real^2) = 5.
-    let wass = (fake.mean_all().unwrap() - real.mean_all().unwrap()).unwrap();
-    assert_eq!(scalar(&wass), -2.0);
-    assert_eq!(scalar(&losses::l_adv(&fake).unwrap()), 0.0);
-    assert_eq!(scalar(&losses::l_adv(&real).unwrap()), -2.0);
+    let (_vars, v) = tiny_v();
+    let c_real = Tensor::new(&[1.0f64, 3.0], &CPU).unwrap();
+    let c_fake = Tensor::new(&[0.5f64, -0.5], &CPU).unwrap();
+    let (real, fake) = (seeded((2, 3, 32, 32), 3), seeded((2, 3, 32, 32), 4));
+    // -mean(c_real) + mean(c_fake) = -2 + 0; mean(c_real^2) = 5; no penalty on a lazy step.
+    let terms = losses::l_dis(&v, &c_real, &c_fake, &real, &fake, None).unwrap();
+    assert_eq!(scalar(&terms.wasserstein), -2.0);
+    assert_eq!(scalar(&terms.drift), 5.0);
+    assert!(terms.gradient_penalty.is_none());
+    // On a penalty step the penalty is WGAN-GP's at the given interpolation weights.
+    let eps = Tensor::new(&[0.3f64, 0.8], &CPU).unwrap();
+    let terms = losses::l_dis(&v, &c_real, &c_fake, &real, &fake, Some(&eps)).unwrap();
+    assert_eq!(
+        scalar(&terms.gradient_penalty.unwrap()),
+        scalar(&losses::gradient_penalty(&v, &real, &fake, &eps).unwrap())
+    );
+    assert_eq!(scalar(&losses::l_adv(&c_fake).unwrap()), 0.0);
+    assert_eq!(scalar(&losses::l_adv(&c_real).unwrap()), -2.0);
 }
 
 #[test]

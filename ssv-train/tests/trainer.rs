@@ -115,6 +115,38 @@ fn losses_stay_finite_and_every_term_is_logged() {
     assert_ne!(losses[0], losses[1], "the weights move");
 }
 
+/// Under a lazy penalty (every 4th step, weighted 4x), the logged `L_dis` is what V's step
+/// optimised, on the penalty steps and between them, for both adversarial games.
+#[test]
+fn the_logged_l_dis_is_the_optimised_one_under_a_lazy_penalty() {
+    for loss in ["wgan_gp", "logistic_r1"] {
+        let lazy = config()
+            .with_overrides(&format!(
+                r#"{{"gradient_penalty_every": 4, "adversarial": {{"loss": "{loss}", "r1_gamma": 0.5}}}}"#
+            ))
+            .unwrap();
+        let w = lazy.weights.clone();
+        let mut t = Trainer::new(ModelConfig::tiny(), lazy, 2, &CPU).unwrap();
+        for (step, l) in run(&mut t, 0..5).iter().enumerate() {
+            let term = |n: &str| l.terms[n];
+            let v = term("L_dis")
+                + w.style * term("L_sv.style")
+                + w.viewpoint * term("L_sv.viewpoint")
+                + w.image_consistency * term("L_imc")
+                + w.v_flip * term("L_sym");
+            assert!(
+                (v - l.loss_v).abs() < 1e-4 * (1.0 + v.abs()),
+                "{loss} step {step}: {v} vs {}",
+                l.loss_v
+            );
+            let penalty = ["L_dis.gradient_penalty", "L_dis.r1"]
+                .iter()
+                .any(|n| l.terms.contains_key(*n));
+            assert_eq!(penalty, step % 4 == 0, "{loss} step {step}");
+        }
+    }
+}
+
 #[test]
 fn the_same_seed_starts_the_same_run() {
     let a = run(
@@ -376,7 +408,9 @@ fn the_logistic_game_logs_its_terms_and_r1_on_every_kth_step() {
         assert!(!l.terms.contains_key("L_dis.wasserstein") && !l.terms.contains_key("L_dis.drift"));
         assert_eq!(l.terms.contains_key("L_dis.r1"), k % 2 == 0, "step {k}");
         let r1 = l.terms.get("L_dis.r1").copied().unwrap_or_default();
-        let expected = l.terms["L_dis.logistic"] + cfg.adversarial.r1_gamma / 2.0 * r1;
+        // As optimised: the lazy R1 counts k = 2 times on the steps that compute it.
+        let k = cfg.gradient_penalty_every as f64;
+        let expected = l.terms["L_dis.logistic"] + cfg.adversarial.r1_gamma / 2.0 * k * r1;
         assert!((l.terms["L_dis"] - expected).abs() < 1e-9);
         // softplus terms are positive; the critic starts near c = 0, where each is ln 2.
         assert!(l.terms["L_adv"] > 0.0 && l.terms["L_dis.logistic"] > 0.0);

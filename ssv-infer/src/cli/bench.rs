@@ -15,7 +15,6 @@ use serde::Serialize;
 use ssv_core::checkpoint::prefix;
 use ssv_core::{Checkpoint, ModelConfig, ViewpointNet};
 
-use crate::cli::macs::gmacs_per_image;
 use crate::{InferError, Predictor};
 
 type Result<T> = std::result::Result<T, InferError>;
@@ -78,7 +77,7 @@ pub fn run(predictor: &Predictor, batch_size: usize, duration: Duration) -> Resu
         std::hint::black_box(predictions);
     }
     let median = percentile(&mut ms, 0.5);
-    let gmacs = gmacs_per_image(&predictor.config().v);
+    let gmacs = predictor.config().v.macs_per_image() as f64 * 1e-9;
     Ok(BenchReport {
         preset: predictor.config().preset.clone(),
         batch_size,

@@ -8,8 +8,6 @@ use ssv_core::checkpoint::{prefix, Origin};
 use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
 use ssv_core::{Calibration, Checkpoint, ModelConfig};
 
-use crate::cli::macs::gmacs_per_image;
-
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelInfo {
     pub path: String,
@@ -38,7 +36,7 @@ impl ModelInfo {
             parameters: parameter_count(&viewpoint_net_shapes(&checkpoint.config.v, prefix::V)?),
             tensors: checkpoint.tensors.len(),
             ignored_tensors: checkpoint.ignored.len(),
-            gmacs_per_image: gmacs_per_image(&checkpoint.config.v),
+            gmacs_per_image: checkpoint.config.v.macs_per_image() as f64 * 1e-9,
             calibration: checkpoint.calibration.clone(),
         })
     }

@@ -8,6 +8,5 @@
 pub mod allocator;
 pub mod bench;
 pub mod info;
-pub mod macs;
 pub mod output;
 pub mod overlay;

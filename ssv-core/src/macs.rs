@@ -1,6 +1,6 @@
 //! Multiply-accumulate count of V's inference graph (supplementary Table 4; docs/method.md,
-//! "Networks"), derived from the [`VConfig`] alone, independently of how `ssv_core` builds the
-//! network.
+//! "Networks"), layer by layer, derived from the [`VConfig`] alone: what `VConfig::macs_per_image`
+//! sums, and what the tests check against the network's real tensor shapes.
 //!
 //! Every convolution and linear layer counts `outputs x inputs-per-output` MACs:
 //! `H_out * W_out * C_out * C_in * k * k` for a conv, `out * in` for a linear. Biases,
@@ -8,7 +8,7 @@
 //! as is customary. With `skip_first_block` the released network's effective graph is
 //! counted: its second stem on the pooled image, and no first block (see `VConfig`).
 
-use ssv_core::VConfig;
+use crate::config::VConfig;
 
 /// One layer's MACs per image, named as its tensors are (`blocks.0.conv1`, `azimuth.fc`, ...).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -18,7 +18,7 @@ pub struct LayerMacs {
 }
 
 /// The layers V runs on one image, in order.
-pub fn layer_macs(cfg: &VConfig) -> Vec<LayerMacs> {
+pub fn v_layer_macs(cfg: &VConfig) -> Vec<LayerMacs> {
     let mut layers = Vec::new();
     let mut push = |name: String, macs: usize| {
         layers.push(LayerMacs {
@@ -59,21 +59,11 @@ pub fn layer_macs(cfg: &VConfig) -> Vec<LayerMacs> {
     layers
 }
 
-/// MACs per image of V's inference graph.
-pub fn macs_per_image(cfg: &VConfig) -> u64 {
-    layer_macs(cfg).iter().map(|l| l.macs).sum()
-}
-
-/// [`macs_per_image`] in units of 10^9.
-pub fn gmacs_per_image(cfg: &VConfig) -> f64 {
-    macs_per_image(cfg) as f64 * 1e-9
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ssv_core::config::{ModelConfig, PRESETS};
-    use ssv_core::shapes::viewpoint_net_shapes;
+    use crate::config::{ModelConfig, PRESETS};
+    use crate::shapes::viewpoint_net_shapes;
 
     /// The tiny preset by hand: 32 px, stem 8, blocks [8, 16, 16] at 32, 16, 8 px, final 16,
     /// heads 16, style 16.
@@ -89,20 +79,20 @@ mod tests {
             + 16 + 16 * 16 // score, style
             + 3 * (16 * 16 + 16 * 2 + 16 * 4); // angle heads
         assert_eq!(expected, 2_428_464);
-        assert_eq!(macs_per_image(&cfg), expected);
+        assert_eq!(cfg.macs_per_image(), expected);
     }
 
     #[test]
     fn presets_have_the_documented_cost() {
         // V costs about 20-35 GMACs per image: the upper end is the full graph of supplementary
-        // Table 4 (whose 128^2 block alone is 14.5), the lower the released one
-        // (docs/method.md, "Networks"); config.rs: small is about 0.24.
-        let paper = gmacs_per_image(&ModelConfig::paper(64).v);
+        // Table 4 (whose 128^2 block alone is 14.5), the lower the released one, which skips
+        // that block (docs/method.md, "Networks"); small is about 0.24.
+        let gmacs = |cfg: &VConfig| cfg.macs_per_image() as f64 * 1e-9;
+        let paper = gmacs(&ModelConfig::paper(64).v);
         assert!((35.0..36.0).contains(&paper), "{paper}");
-        // The released graph skips the 128^2 block: about 21 GMACs (candle-on-cpu notes).
-        let official = gmacs_per_image(&ModelConfig::preset("official").unwrap().v);
+        let official = gmacs(&ModelConfig::preset("official").unwrap().v);
         assert!((20.0..22.5).contains(&official), "{official}");
-        let small = gmacs_per_image(&ModelConfig::small().v);
+        let small = gmacs(&ModelConfig::small().v);
         assert!((0.2..0.3).contains(&small), "{small}");
     }
 
@@ -115,7 +105,7 @@ mod tests {
             for skip in [false, true] {
                 cfg.skip_first_block = skip;
                 let shapes = viewpoint_net_shapes(&cfg, "v").unwrap();
-                let layers = layer_macs(&cfg);
+                let layers = v_layer_macs(&cfg);
                 let r = cfg.resolution;
                 for layer in &layers {
                     let weight = &shapes[&format!("v.{}.weight", layer.name)];
