@@ -61,6 +61,7 @@ struct PredictArgs {
     /// The checkpoint (ssv-rs safetensors, or the released VPNet weights)
     #[arg(long, short, value_name = "M.safetensors")]
     model: PathBuf,
+    /// How each record is printed on stdout
     #[arg(long, value_enum, default_value_t)]
     format: Format,
     /// Images per forward pass of V
@@ -82,6 +83,7 @@ struct PredictArgs {
 
 #[derive(Args)]
 struct InfoArgs {
+    /// The checkpoint to describe
     #[arg(value_name = "M.safetensors")]
     model: PathBuf,
     /// One JSON object instead of text
@@ -91,8 +93,10 @@ struct InfoArgs {
 
 #[derive(Args)]
 struct BenchArgs {
+    /// Network sizes to time, with random weights
     #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
     preset: String,
+    /// Images per forward pass
     #[arg(long, default_value = "1", value_name = "B")]
     batch_size: NonZeroUsize,
     /// Time to spend on timed batches (after a warm-up)
@@ -259,4 +263,25 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
         false => println!("{report}"),
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every flag and argument of every subcommand says what it is in `--help`.
+    #[test]
+    fn every_argument_has_help_text() {
+        let cli = super::Cli::command();
+        let mut missing = Vec::new();
+        for command in std::iter::once(&cli).chain(cli.get_subcommands()) {
+            for arg in command.get_arguments() {
+                let builtin = matches!(arg.get_id().as_str(), "help" | "version");
+                if !builtin && arg.get_help().is_none() {
+                    missing.push(format!("{} --{}", command.get_name(), arg.get_id()));
+                }
+            }
+        }
+        assert!(missing.is_empty(), "no help text: {missing:?}");
+    }
 }

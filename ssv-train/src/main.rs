@@ -68,10 +68,13 @@ enum Command {
         /// Stop after this many minutes of this invocation (checkpointed)
         #[arg(long)]
         minutes: Option<f64>,
+        /// Images per batch [default: the recipe's]
         #[arg(long)]
         batch_size: Option<usize>,
+        /// Adam's learning rate [default: the recipe's]
         #[arg(long)]
         lr: Option<f64>,
+        /// Seeds the weights, the order of the images and every sampled viewpoint and style
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Steps between checkpoints (one is always written at the end)
@@ -104,6 +107,7 @@ enum Command {
         /// A run checkpoint (RUN/ckpt-STEP.safetensors)
         #[arg(long)]
         model: PathBuf,
+        /// The refinable model to write
         #[arg(long)]
         out: PathBuf,
     },
@@ -117,19 +121,25 @@ enum Command {
         /// Run folder: v-latest.safetensors and metrics.jsonl
         #[arg(long)]
         out: PathBuf,
+        /// Total steps (give --steps, --minutes or both)
         #[arg(long)]
         steps: Option<u64>,
+        /// Stop after this many minutes
         #[arg(long)]
         minutes: Option<f64>,
+        /// Labeled images per batch
         #[arg(long, default_value_t = 16)]
         batch_size: usize,
+        /// Adam's learning rate
         #[arg(long, default_value_t = 5e-4)]
         lr: f64,
+        /// Seeds the weights and the order of the images
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
     /// List the presets with their resolution, style size and GMACs per image
     Presets {
+        /// JSON instead of a table
         #[arg(long)]
         json: bool,
     },
@@ -137,16 +147,19 @@ enum Command {
     Bench {
         #[command(flatten)]
         net: NetArgs,
+        /// Images per batch
         #[arg(long, default_value_t = 8)]
         batch_size: usize,
         /// Timed repeats of each part (after one warm-up)
         #[arg(long, default_value_t = 5)]
         repeats: usize,
+        /// JSON instead of a table
         #[arg(long)]
         json: bool,
     },
     /// Fit the map from V's angles to a labeled folder's on --n of its images (into --out)
     Calibrate {
+        /// The V to calibrate: a run's v-latest.safetensors or one of its checkpoints
         #[arg(long, value_name = "V.safetensors")]
         model: PathBuf,
         /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
@@ -158,6 +171,7 @@ enum Command {
         /// Seed of the draw (the baseline draws the same images for the same --n and --seed)
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// linear (per angle, the paper's protocol) or rotation (one 3D rotation, for full-circle azimuth)
         #[arg(long, value_enum, default_value_t)]
         method: Method,
         /// The checkpoint with the calibration set (may be --model itself)
@@ -166,8 +180,10 @@ enum Command {
     },
     /// Score a calibrated V on the labeled images its calibration was not fitted on
     Eval {
+        /// A calibrated V (what `ssv-train calibrate --out` wrote)
         #[arg(long, value_name = "V.safetensors")]
         model: PathBuf,
+        /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
         #[arg(long, value_name = "DIR")]
         labeled: PathBuf,
         /// One JSON line instead of a table
@@ -179,17 +195,22 @@ enum Command {
         /// V to take features from (else a fresh one: --preset and --init-seed)
         #[arg(long, value_name = "V.safetensors", required_unless_present = "preset")]
         model: Option<PathBuf>,
+        /// Preset of a fresh, untrained V (instead of --model)
         #[arg(long, conflicts_with = "model", value_parser = PossibleValuesParser::new(PRESETS))]
         preset: Option<String>,
         /// Seed of the fresh V's weights (as `train --seed` draws them)
         #[arg(long, default_value_t = 0, requires = "preset")]
         init_seed: u64,
+        /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
         #[arg(long, value_name = "DIR")]
         labeled: PathBuf,
+        /// Images the regression is fitted on (drawn as `calibrate` draws them)
         #[arg(long, default_value_t = calibrate::DEFAULT_N)]
         n: usize,
+        /// Seed of that draw
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// One JSON line instead of a table
         #[arg(long)]
         json: bool,
     },
@@ -236,11 +257,13 @@ enum Command {
         /// Random subsets the estimate is averaged over
         #[arg(long, default_value_t = 100)]
         subsets: usize,
+        /// Images per random subset
         #[arg(long, default_value_t = 1000)]
         subset_size: usize,
         /// Seeds S's viewpoints and styles, and the choice of images and subsets
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// One JSON line instead of text
         #[arg(long)]
         json: bool,
         #[command(flatten)]
@@ -264,6 +287,7 @@ enum Command {
         /// Chooses the images, and S's viewpoints and styles
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// One JSON line instead of text
         #[arg(long)]
         json: bool,
         #[command(flatten)]
@@ -283,6 +307,7 @@ enum Command {
         /// Image side in pixels (at least 16)
         #[arg(long, default_value_t = 64)]
         size: u32,
+        /// Seeds the objects, their viewpoints, lighting and backgrounds
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// A new or empty folder
@@ -862,4 +887,25 @@ fn presets(json: bool) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every flag and argument of every subcommand says what it is in `--help`.
+    #[test]
+    fn every_argument_has_help_text() {
+        let cli = super::Cli::command();
+        let mut missing = Vec::new();
+        for command in std::iter::once(&cli).chain(cli.get_subcommands()) {
+            for arg in command.get_arguments() {
+                let builtin = matches!(arg.get_id().as_str(), "help" | "version");
+                if !builtin && arg.get_help().is_none() {
+                    missing.push(format!("{} --{}", command.get_name(), arg.get_id()));
+                }
+            }
+        }
+        assert!(missing.is_empty(), "no help text: {missing:?}");
+    }
 }
