@@ -272,16 +272,7 @@ mod tests {
     /// Every flag and argument of every subcommand says what it is in `--help`.
     #[test]
     fn every_argument_has_help_text() {
-        let cli = super::Cli::command();
-        let mut missing = Vec::new();
-        for command in std::iter::once(&cli).chain(cli.get_subcommands()) {
-            for arg in command.get_arguments() {
-                let builtin = matches!(arg.get_id().as_str(), "help" | "version");
-                if !builtin && arg.get_help().is_none() {
-                    missing.push(format!("{} --{}", command.get_name(), arg.get_id()));
-                }
-            }
-        }
+        let missing = ssv_infer::cli::help::arguments_without_help(&super::Cli::command());
         assert!(missing.is_empty(), "no help text: {missing:?}");
     }
 }

@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ssv_core::{Checkpoint, ModelConfig};
-use ssv_train::config::{AdversarialLoss, AugmentConfig};
+use ssv_train::config::{AdversarialLoss, AugmentConfig, LossWeights};
 use ssv_train::losses::flip_horizontal;
 use ssv_train::{StepLosses, TrainConfig, TrainError, Trainer};
 
@@ -93,16 +93,7 @@ fn losses_stay_finite_and_every_term_is_logged() {
     let w = &config().weights;
     let l = &losses[3];
     let t = |n: &str| l.terms[n];
-    let v = t("L_dis")
-        + w.style * t("L_sv.style")
-        + w.viewpoint * t("L_sv.viewpoint")
-        + w.image_consistency * t("L_imc")
-        + w.v_flip * t("L_sym");
-    assert!(
-        (v - l.loss_v).abs() < 1e-4 * (1.0 + v.abs()),
-        "{v} vs {}",
-        l.loss_v
-    );
+    assert_v_total_is_the_weighted_terms(l, w, "step 3");
     let s = t("L_adv")
         + w.style * t("L_sv,pair.style")
         + w.viewpoint * t("L_sv,pair.viewpoint")
@@ -113,6 +104,21 @@ fn losses_stay_finite_and_every_term_is_logged() {
         l.loss_s
     );
     assert_ne!(losses[0], losses[1], "the weights move");
+}
+
+/// V's optimised total is `L_dis` plus the weighted terms of V's step, as logged.
+fn assert_v_total_is_the_weighted_terms(l: &StepLosses, w: &LossWeights, what: &str) {
+    let t = |n: &str| l.terms[n];
+    let v = t("L_dis")
+        + w.style * t("L_sv.style")
+        + w.viewpoint * t("L_sv.viewpoint")
+        + w.image_consistency * t("L_imc")
+        + w.v_flip * t("L_sym");
+    assert!(
+        (v - l.loss_v).abs() < 1e-4 * (1.0 + v.abs()),
+        "{what}: {v} vs {}",
+        l.loss_v
+    );
 }
 
 /// Under a lazy penalty (every 4th step, weighted 4x), the logged `L_dis` is what V's step
@@ -128,17 +134,7 @@ fn the_logged_l_dis_is_the_optimised_one_under_a_lazy_penalty() {
         let w = lazy.weights.clone();
         let mut t = Trainer::new(ModelConfig::tiny(), lazy, 2, &CPU).unwrap();
         for (step, l) in run(&mut t, 0..5).iter().enumerate() {
-            let term = |n: &str| l.terms[n];
-            let v = term("L_dis")
-                + w.style * term("L_sv.style")
-                + w.viewpoint * term("L_sv.viewpoint")
-                + w.image_consistency * term("L_imc")
-                + w.v_flip * term("L_sym");
-            assert!(
-                (v - l.loss_v).abs() < 1e-4 * (1.0 + v.abs()),
-                "{loss} step {step}: {v} vs {}",
-                l.loss_v
-            );
+            assert_v_total_is_the_weighted_terms(l, &w, &format!("{loss} step {step}"));
             let penalty = ["L_dis.gradient_penalty", "L_dis.r1"]
                 .iter()
                 .any(|n| l.terms.contains_key(*n));
