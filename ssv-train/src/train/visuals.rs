@@ -25,7 +25,7 @@ pub const PLOT_SIZE: (u32, u32) = (900, 500);
 
 /// DejaVu Sans, bundled because plotters' `ab_glyph` text backend draws only fonts registered
 /// with it, and a training machine may have no fonts installed (licence beside it in `assets/`).
-static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 
 /// Why a picture could not be written. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
