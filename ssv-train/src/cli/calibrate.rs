@@ -1,0 +1,67 @@
+//! `ssv-train calibrate`.
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::Args;
+use ssv_train::calibrate::{self, CalibrateOptions, Method};
+use ssv_train::labeled::LabeledFolder;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use super::warn;
+
+/// Fit the map from V's angles to a labeled folder's on --n of its images (into --out)
+#[derive(Args)]
+pub struct CalibrateArgs {
+    /// The V to calibrate: a run's v-latest.safetensors or one of its checkpoints
+    #[arg(long, value_name = "V.safetensors")]
+    pub model: PathBuf,
+    /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
+    #[arg(long, value_name = "DIR")]
+    pub labeled: PathBuf,
+    /// Images drawn for the fit
+    #[arg(long, default_value_t = calibrate::DEFAULT_N)]
+    pub n: usize,
+    /// Seed of the draw (the baseline draws the same images for the same --n and --seed)
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// linear (per angle, the paper's protocol) or rotation (one 3D rotation, for full-circle azimuth)
+    #[arg(long, value_enum, default_value_t)]
+    pub method: Method,
+    /// The checkpoint with the calibration set (may be --model itself)
+    #[arg(long, value_name = "V-cal.safetensors")]
+    pub out: PathBuf,
+}
+
+impl CalibrateArgs {
+    pub fn run(self) -> Result<ExitCode> {
+        let Self {
+            model,
+            labeled,
+            n,
+            seed,
+            method,
+            out,
+        } = self;
+        let folder = LabeledFolder::read(&labeled)?;
+        let mut checkpoint = ssv_core::Checkpoint::load(&model, &Device::Cpu)?;
+        let options = CalibrateOptions { n, seed, method };
+        let summary = calibrate::calibrate(&mut checkpoint, &folder, &options)?;
+        warn(&summary.warnings, &summary.skipped);
+        checkpoint.save(&out)?;
+        let cal = &summary.calibration;
+        println!(
+            "calibrated ({}) on {} images of {}, seed {seed}: {}",
+            method.name(),
+            cal.images.len(),
+            folder.labels.display(),
+            out.display()
+        );
+        println!("{}", serde_json::to_string(&cal.map)?);
+        println!(
+            "on the calibration images: MAE mean {:.2} deg, median geodesic {:.2} deg",
+            summary.fit.mae_deg.mean, summary.fit.median_geodesic_deg
+        );
+        Ok(ExitCode::SUCCESS)
+    }
+}

@@ -1,0 +1,72 @@
+//! `ssv-train critic`.
+
+use anyhow::{bail, Result};
+use clap::Args;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use super::DeviceArg;
+
+/// Whether V's critic has learned its training images by heart (ADA's heuristics r_v and
+/// r_t): its scores on training images, held-out real images and S's images
+#[derive(Args)]
+pub struct CriticArgs {
+    /// A run checkpoint (ckpt-STEP.safetensors of a training run)
+    #[arg(long, value_name = "CKPT.safetensors")]
+    pub model: PathBuf,
+    /// The images the run trained on
+    #[arg(long)]
+    pub train: PathBuf,
+    /// Real images of the same collection that the run never saw
+    #[arg(long)]
+    pub held_out: PathBuf,
+    /// Images of each source (fewer when a folder holds fewer)
+    #[arg(long, default_value_t = 1000)]
+    pub n: usize,
+    /// Chooses the images, and S's viewpoints and styles
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// One JSON line instead of text
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+impl CriticArgs {
+    pub fn run(self) -> Result<ExitCode> {
+        let Self {
+            model,
+            train,
+            held_out,
+            n,
+            seed,
+            json,
+            device,
+        } = self;
+        if n < 2 {
+            bail!("--n must be at least 2");
+        }
+        let device = device.open()?;
+        let report = ssv_train::critic::critic_report(&model, &train, &held_out, n, seed, &device)?;
+        if json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else {
+            for (name, s) in [
+                ("training images", report.train),
+                ("held-out images", report.held_out),
+                ("S's images", report.synthetic),
+            ] {
+                println!(
+                    "{name:<16} {:>5}  score {:+.4} (sd {:.4})",
+                    s.n, s.mean, s.sd
+                );
+            }
+            println!(
+                "step {}: r_v {:.3} (0: unseen images score as training ones; 1: as S's), r_t {:.3}",
+                report.step, report.r_v, report.r_t
+            );
+        }
+        Ok(ExitCode::SUCCESS)
+    }
+}

@@ -1,0 +1,135 @@
+//! The subcommands of `ssv-train`, one file each, and what they share: where the networks
+//! run, a preset's networks, and the reports on stderr and stdout.
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::builder::PossibleValuesParser;
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use ssv_core::config::PRESETS;
+use ssv_core::ModelConfig;
+use ssv_train::labeled::Skipped;
+use std::io::IsTerminal;
+use std::process::ExitCode;
+
+pub mod baseline;
+pub mod bench;
+pub mod calibrate;
+pub mod critic;
+pub mod eval;
+pub mod kid;
+pub mod presets;
+pub mod sample;
+pub mod strip;
+pub mod supervise;
+pub mod synth;
+pub mod train;
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum DeviceKind {
+    Cpu,
+    Cuda,
+}
+
+/// Where the networks run.
+#[derive(Args)]
+pub struct DeviceArg {
+    /// cuda needs a build with `--features cuda`
+    #[arg(
+        long = "device",
+        value_name = "DEVICE",
+        value_enum,
+        default_value = "cpu"
+    )]
+    pub kind: DeviceKind,
+}
+
+impl DeviceArg {
+    pub fn open(&self) -> Result<Device> {
+        match self.kind {
+            DeviceKind::Cpu => Ok(Device::Cpu),
+            DeviceKind::Cuda => Device::new_cuda(0).context(
+                "--device cuda: no CUDA device (ssv-train must be built with --features cuda)",
+            ),
+        }
+    }
+}
+
+/// A preset's networks and where they run.
+#[derive(Args)]
+pub struct NetArgs {
+    /// Network sizes (`ssv-train presets` lists them)
+    #[arg(long, default_value = "small", value_parser = PossibleValuesParser::new(PRESETS))]
+    pub preset: String,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+impl NetArgs {
+    pub fn model(&self) -> Result<ModelConfig> {
+        preset(&self.preset)
+    }
+}
+
+pub fn preset(name: &str) -> Result<ModelConfig> {
+    ModelConfig::preset(name).with_context(|| format!("unknown preset {name}"))
+}
+
+pub fn warn(warnings: &[String], skipped: &[Skipped]) {
+    for w in warnings {
+        eprintln!("warning: {w}");
+    }
+    for s in skipped {
+        eprintln!("warning: skipped {}: {}", s.path.display(), s.reason);
+    }
+}
+
+pub fn report(report: &ssv_train::metrics::EvalReport, json: bool) -> Result<ExitCode> {
+    match json {
+        true => println!("{}", serde_json::to_string(report)?),
+        false => print!("{}", report.table()),
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Steps, rate and loss on stderr when it is a terminal; hidden otherwise.
+pub fn progress_bar(steps: Option<u64>) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let (bar, template) = match steps {
+        Some(n) => (
+            ProgressBar::new(n),
+            "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
+        ),
+        None => (
+            ProgressBar::no_length(),
+            "{pos} steps {per_sec} {elapsed} {msg}",
+        ),
+    };
+    if let Ok(style) = ProgressStyle::with_template(template) {
+        bar.set_style(style);
+    }
+    bar
+}
+
+/// How long a run trains: `--steps`, `--minutes` or both (whichever ends first).
+#[derive(Args)]
+pub struct BudgetArgs {
+    /// Total steps of the run (a resumed `train` run does the rest)
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Stop after this many minutes of this invocation (`train` writes a checkpoint)
+    #[arg(long)]
+    pub minutes: Option<f64>,
+}
+
+impl BudgetArgs {
+    /// An error unless a budget was given.
+    pub fn require(&self) -> Result<()> {
+        if self.steps.is_none() && self.minutes.is_none() {
+            anyhow::bail!("give --steps N or --minutes M");
+        }
+        Ok(())
+    }
+}

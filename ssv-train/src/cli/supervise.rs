@@ -1,0 +1,98 @@
+//! `ssv-train supervise`.
+
+use anyhow::Result;
+use candle_core::Device;
+use clap::Args;
+use ssv_core::ModelConfig;
+use ssv_train::config::AdamConfig;
+use ssv_train::labeled::LabeledFolder;
+use ssv_train::supervised::{self, Budget, LabeledImages, SupervisedConfig};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use super::{progress_bar, BudgetArgs, NetArgs};
+
+/// Train V directly on a labeled folder (the reproduction's supervised upper bound)
+#[derive(Args)]
+pub struct SuperviseArgs {
+    /// Labeled folder: DIR/labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) and images
+    #[arg(long)]
+    pub labeled: PathBuf,
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// Run folder: v-latest.safetensors and metrics.jsonl
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub budget: BudgetArgs,
+    /// Labeled images per batch
+    #[arg(long, default_value_t = 16)]
+    pub batch_size: usize,
+    /// Adam's learning rate
+    #[arg(long, default_value_t = 5e-4)]
+    pub lr: f64,
+    /// Seeds the weights and the order of the images
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl SuperviseArgs {
+    pub fn run(self) -> Result<ExitCode> {
+        self.budget.require()?;
+        let Self {
+            labeled,
+            net,
+            out,
+            budget: BudgetArgs { steps, minutes },
+            batch_size,
+            lr,
+            seed,
+        } = self;
+        supervise(
+            &labeled,
+            &net.model()?,
+            &out,
+            SupervisedConfig {
+                batch_size,
+                seed,
+                budget: Budget { steps, minutes },
+                adam: AdamConfig {
+                    lr,
+                    ..SupervisedConfig::default().adam
+                },
+            },
+            &net.device.open()?,
+        )
+    }
+}
+
+fn supervise(
+    labeled: &Path,
+    model: &ModelConfig,
+    out: &Path,
+    config: SupervisedConfig,
+    device: &Device,
+) -> Result<ExitCode> {
+    let folder = LabeledFolder::read(labeled)?;
+    let samples: Vec<_> = folder
+        .images
+        .iter()
+        .map(|image| (image.path.clone(), image.truth))
+        .collect();
+    eprintln!("decoding {} labeled images", samples.len());
+    let data = LabeledImages::decode(&samples, model.v.resolution as u32)?;
+    let bar = progress_bar(config.budget.steps);
+    let summary = supervised::train(model, &config, &data, out, device, |step, loss| {
+        bar.set_position(step);
+        bar.set_message(format!("loss {loss:.4}"));
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "done: {} steps in {:.0} s, final loss {:.4}; wrote {}",
+        summary.steps,
+        summary.seconds,
+        summary.final_loss,
+        summary.model.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,162 @@
+//! `ssv-train train`.
+
+use anyhow::{Context, Result};
+use clap::builder::PossibleValuesParser;
+use clap::Args;
+use ssv_core::config::PRESETS;
+use ssv_train::config::Recipe;
+use ssv_train::session::{self, Overrides, TrainOptions};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use super::{preset, BudgetArgs, DeviceArg};
+
+/// Train V and S from a folder of unlabeled images
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Image folder (searched recursively: jpg, png, webp, bmp)
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Network sizes (`ssv-train presets` lists them); default: those of the --init or
+    /// resumed checkpoint, else small
+    #[arg(long, value_parser = PossibleValuesParser::new(PRESETS))]
+    pub preset: Option<String>,
+    #[command(flatten)]
+    pub device: DeviceArg,
+    /// Run folder: checkpoints, metrics, pictures
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub budget: BudgetArgs,
+    /// Images per batch [default: the recipe's]
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Adam's learning rate [default: the recipe's]
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Seeds the weights, the order of the images and every sampled viewpoint and style
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Steps between checkpoints (one is always written at the end)
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: u64,
+    /// Run checkpoints to keep
+    #[arg(long, default_value_t = 3)]
+    pub keep: usize,
+    /// Steps between sample grids and viewpoint sweeps
+    #[arg(long, default_value_t = 500)]
+    pub visuals_every: u64,
+    /// Continue the newest valid checkpoint in --out (a folder without one starts afresh)
+    #[arg(long)]
+    pub resume: bool,
+    /// Start from this checkpoint's weights (fresh optimisers, step 0)
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// The named settings to start from: faces (the best measured, the default), released
+    /// (the authors' code) or cars (full-circle azimuth); a resumed run keeps its own
+    #[arg(long)]
+    pub recipe: Option<Recipe>,
+    /// Training config JSON (any subset of the fields of `config.json`'s "train"),
+    /// overriding the recipe's values
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl TrainArgs {
+    pub fn run(self) -> Result<ExitCode> {
+        self.budget.require()?;
+        let Self {
+            data,
+            preset: preset_name,
+            device,
+            out,
+            budget: BudgetArgs { steps, minutes },
+            batch_size,
+            lr,
+            seed,
+            checkpoint_every,
+            keep,
+            visuals_every,
+            resume,
+            init,
+            recipe,
+            config,
+        } = self;
+        let base = recipe.unwrap_or_default().config();
+        // An explicit recipe or config file is an override a resumed run applies; without
+        // either, a resumed run keeps the config it saved.
+        let file_config = match (&config, recipe) {
+            (Some(path), _) => {
+                let text =
+                    std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+                Some(base.with_overrides(&text).map_err(|e| {
+                    anyhow::anyhow!("{}: not a training config: {e}", path.display())
+                })?)
+            }
+            (None, Some(_)) => Some(base.clone()),
+            (None, None) => None,
+        };
+        let mut train_config = file_config.clone().unwrap_or(base);
+        if let Some(b) = batch_size {
+            train_config.batch_size = b;
+        }
+        if let Some(lr) = lr {
+            train_config.adam.lr = lr;
+        }
+        let stop = Arc::new(AtomicBool::new(false));
+        let handler_stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if handler_stop.swap(true, Ordering::SeqCst) {
+                eprintln!("\ninterrupted again: exiting without a checkpoint");
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupted: finishing this step and writing a checkpoint (Ctrl-C again to quit now)");
+        })
+        .context("installing the Ctrl-C handler")?;
+        let options = TrainOptions {
+            data,
+            out,
+            model: preset_name.as_deref().map(preset).transpose()?,
+            config: train_config,
+            steps,
+            minutes,
+            checkpoint_every,
+            keep,
+            visuals_every,
+            resume,
+            init,
+            seed,
+            overrides: Overrides {
+                config: file_config,
+                lr,
+                batch_size,
+            },
+            progress: std::io::stderr().is_terminal(),
+        };
+        let summary = session::train(&options, &device.open()?, &stop)?;
+        let ckpt = summary
+            .checkpoint
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        eprintln!(
+            "{} at step {} (started at {}); checkpoint {ckpt}; {} unreadable image(s) skipped",
+            if summary.interrupted {
+                "interrupted"
+            } else {
+                "done"
+            },
+            summary.last_step,
+            summary.first_step,
+            summary.skipped_images
+        );
+        Ok(if summary.interrupted {
+            ExitCode::from(130)
+        } else {
+            ExitCode::SUCCESS
+        })
+    }
+}
