@@ -4,11 +4,11 @@ use std::path::PathBuf;
 
 use ssv_core::CheckpointError;
 
-use crate::calibrate::FitError;
 use crate::data::DataError;
 use crate::labeled::LabelsError;
 use crate::perceptual::PerceptualError;
 use crate::visuals::VisualsError;
+use ssv_core::calibration::fit::FitError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {

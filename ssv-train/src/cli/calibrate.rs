@@ -26,7 +26,7 @@ pub struct CalibrateArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// linear (per angle, the paper's protocol) or rotation (one 3D rotation, for full-circle azimuth)
-    #[arg(long, value_enum, default_value_t)]
+    #[arg(long, default_value_t, value_parser = method_parser())]
     pub method: Method,
     /// The checkpoint with the calibration set (may be --model itself)
     #[arg(long, value_name = "V-cal.safetensors")]
@@ -64,4 +64,11 @@ impl CalibrateArgs {
         );
         Ok(ExitCode::SUCCESS)
     }
+}
+
+/// `--method`: one of the calibration methods' names.
+fn method_parser() -> impl clap::builder::TypedValueParser<Value = Method> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(Method::ALL.map(Method::name))
+        .map(|name| name.parse::<Method>().expect("one of the possible values"))
 }

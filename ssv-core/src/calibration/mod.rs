@@ -2,7 +2,10 @@
 //!
 //! Self-supervised angles live in V's own frame; a calibration fitted on a few labeled images
 //! maps them to a dataset's frame. It is stored in the checkpoint's metadata (`ssv.calibration`)
-//! so that a predictor reports calibrated angles. Fitting lives in `ssv-train`.
+//! so that a predictor reports calibrated angles. [`fit`] fits one; `ssv-train calibrate` draws
+//! the labeled images and predicts V's raw angles on them.
+
+pub mod fit;
 
 use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
