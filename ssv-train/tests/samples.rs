@@ -75,3 +75,16 @@ fn a_v_only_checkpoint_and_a_used_folder_are_refused() {
     let err = write_samples(&model, 4, 0, &out, &CPU).unwrap_err();
     assert!(err.to_string().contains("labels.csv"), "{err}");
 }
+
+/// KID's features of S's images keep no graph of S's forward passes: a kept graph per batch
+/// held every batch's activations until the end, 24 GB at 2,000 `mini-16` images.
+#[test]
+fn kid_features_of_s_hold_no_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = run_checkpoint(dir.path());
+    let features = ssv_train::kid::KidFeatures::new(&CPU).unwrap();
+    let (of_s, resolution) =
+        ssv_train::kid::synthesis_features(&features, &model, 60, 1, &CPU).unwrap();
+    assert_eq!((of_s.dim(0).unwrap(), resolution), (60, 32));
+    assert!(!of_s.track_op(), "the features keep S's graph");
+}

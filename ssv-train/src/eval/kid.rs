@@ -202,7 +202,9 @@ pub fn synthesis_features(
     for first in (0..n).step_by(BATCH) {
         let b = BATCH.min(n - first);
         let synth = Synthetic::draw(&mut rng, b, style_dim, &trainer.config().sampling, device)?;
-        let drawn = s.forward(&synth.rotations, &synth.styles)?;
+        // Detached: S's weights are variables, and a kept graph per batch would hold every
+        // batch's activations until the end.
+        let drawn = s.forward(&synth.rotations, &synth.styles)?.detach();
         let quantised = ((drawn.clamp(-1.0, 1.0)? + 1.0)? * 127.5)?
             .round()?
             .affine(1.0 / 127.5, -1.0)?;
