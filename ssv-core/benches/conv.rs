@@ -8,11 +8,11 @@
 //! (all of them by default), `net1` (`net` at batch 1).
 
 use candle_core::{Device, Result, Tensor, Var};
-use ssv_core::layers::activation::leaky_relu;
-use ssv_core::layers::conv2d::{conv2d, conv2d_with_algo, Conv2dAlgo};
-use ssv_core::layers::fused::instance_norm_leaky_relu;
+use ssv_core::kernels::conv2d::{conv2d, conv2d_with_algo, Conv2dAlgo};
+use ssv_core::kernels::fused::instance_norm_leaky_relu;
+use ssv_core::kernels::winograd::Winograd3x3;
+use ssv_core::layers::leaky_relu;
 use ssv_core::layers::norm::instance_norm;
-use ssv_core::layers::winograd::Winograd3x3;
 use std::time::Instant;
 
 /// One conv layer: (Cin, Cout, kernel, padding, H = W).

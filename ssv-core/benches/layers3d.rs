@@ -13,8 +13,8 @@
 use std::time::Instant;
 
 use candle_core::{Device, Result, Tensor, Var};
-use ssv_core::layers::conv2d::conv2d;
-use ssv_core::layers::conv3d::conv3d;
+use ssv_core::kernels::conv2d::conv2d;
+use ssv_core::kernels::conv3d::conv3d;
 use ssv_core::layers::rotate::{rotate_volume, rotate_volume_with_ops};
 use ssv_core::layers::trilinear::{upsample2x, upsample2x_with_ops};
 

@@ -19,7 +19,7 @@ use std::sync::OnceLock;
 
 use candle_core::{bail, Result, Tensor, Var};
 
-use crate::layers::{conv2d, fused};
+use crate::kernels::{fused, partials};
 
 /// The environment variable candle reads, per thread, to keep the graph of gradients.
 const KEEP_GRAPH: &str = "CANDLE_GRAD_DO_NOT_DETACH";
@@ -71,7 +71,7 @@ pub fn differentiable<R: Send>(f: impl FnOnce() -> Result<R> + Send) -> Result<R
 /// differentiated again (a gradient penalty's `grad_x c`). The convolutions skip their weight
 /// gradients in this backward, a third of its convolution work; the input's is exact.
 pub fn input_gradient(loss: &Tensor, input: &Tensor) -> Result<Tensor> {
-    let grads = differentiable(|| conv2d::with_input_gradients_only(|| loss.backward()))?;
+    let grads = differentiable(|| partials::with_input_gradients_only(|| loss.backward()))?;
     match grads.get(input) {
         Some(grad) => Ok(grad.clone()),
         None => bail!("the loss does not depend on the input"),

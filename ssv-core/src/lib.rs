@@ -6,8 +6,8 @@
 //! the viewpoint encoding of Sec. 3, rotations, and the safetensors checkpoint format.
 
 pub mod double_backward;
+pub mod kernels;
 pub mod layers;
-pub mod macs;
 pub mod rotation;
 pub mod viewpoint;
 
@@ -22,6 +22,8 @@ pub use vpnet::{VOutput, ViewpointNet};
 pub mod calibration;
 pub mod checkpoint;
 pub mod shapes;
+#[cfg(test)]
+mod test_support;
 
 pub use calibration::Calibration;
 pub use checkpoint::{Checkpoint, CheckpointError};

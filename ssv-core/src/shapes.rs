@@ -1,6 +1,6 @@
 //! The tensor names and shapes a config implies, read off the model constructors themselves.
 //!
-//! Building a network through a [`ShapeRecorder`] runs the real constructors, so the expected
+//! Building a network through a `ShapeRecorder` runs the real constructors, so the expected
 //! names can never drift from the `VarBuilder` paths the networks use. The recorder hands out
 //! zero-stride broadcasts of a scalar: nothing of the weights' size is allocated.
 

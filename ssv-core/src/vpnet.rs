@@ -23,8 +23,9 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::config::VConfig;
+use crate::kernels::fused;
 use crate::layers::conv2d::FoldedConv2d;
-use crate::layers::{bilinear, fused, leaky_relu, norm, ConvBeforeNorm, EqualConv2d, EqualLinear};
+use crate::layers::{bilinear, leaky_relu, norm, ConvBeforeNorm, EqualConv2d, EqualLinear};
 use crate::viewpoint::{AngleHead, ViewpointHeads};
 
 /// Everything V predicts for a batch.
@@ -38,7 +39,7 @@ pub struct VOutput {
 }
 
 /// IN -> LReLU, the pair that follows every backbone conv but the last: one fused op with a
-/// fused backward on the CPU (see `layers::fused`).
+/// fused backward on the CPU (see `kernels::fused`).
 fn norm_act(xs: &Tensor) -> Result<Tensor> {
     fused::instance_norm_leaky_relu(xs)
 }
@@ -104,7 +105,7 @@ struct FoldedBackbone {
 }
 
 impl FoldedBackbone {
-    /// Precomputes Winograd weights for every 3x3 conv (see `layers::winograd`): once per
+    /// Precomputes Winograd weights for every 3x3 conv (see `kernels::winograd`): once per
     /// frozen net, as the transform costs a pass over the weights.
     fn with_winograd(self) -> Result<Self> {
         Ok(Self {
@@ -124,12 +125,12 @@ impl FoldedBackbone {
             false => images.apply(&self.stem)?,
         };
         for [conv1, conv2] in &self.blocks {
-            let ys = fused::conv2d_instance_norm_leaky_relu(&xs, conv1)?;
-            xs = bilinear::downsample2x(&fused::conv2d_instance_norm_leaky_relu(&ys, conv2)?)?;
+            let ys = conv1.forward_instance_norm_leaky_relu(&xs)?;
+            xs = bilinear::downsample2x(&conv2.forward_instance_norm_leaky_relu(&ys)?)?;
         }
         // As for a batch of one: an image's outputs must not depend on its batch mates.
         let xs = norm::minibatch_stddev(&xs, true)?;
-        let xs = fused::conv2d_instance_norm_leaky_relu(&xs, &self.final_conv1)?;
+        let xs = self.final_conv1.forward_instance_norm_leaky_relu(&xs)?;
         leaky_relu(&xs.apply(&self.final_conv2)?)?.flatten_from(1)
     }
 }

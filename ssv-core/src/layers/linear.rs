@@ -126,7 +126,7 @@ fn affine(xs: &Tensor, weight: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::conv2d::tests::{assert_close, finite_diff, flat, tensor, values};
+    use crate::test_support::{assert_close, finite_diff, flat, tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 

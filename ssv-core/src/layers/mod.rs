@@ -1,26 +1,23 @@
-//! Building blocks that candle does not provide, each differentiable on the CPU.
+//! The blocks the networks are built of (docs/method.md, "Networks"): the equalized-learning-rate
+//! convolutions and linear map, AdaIN, the normalisations, resampling and the volume rotation.
+//! Their arithmetic on the CPU is in [`crate::kernels`].
 
-pub mod activation;
-pub mod bias;
+pub mod adain;
 pub mod bilinear;
 pub mod conv2d;
 pub mod conv3d;
-#[cfg(target_arch = "x86_64")]
-mod direct3d;
-pub mod fused;
-#[cfg(target_arch = "x86_64")]
-mod gather_gemm;
 pub mod linear;
 pub mod norm;
 pub mod rotate;
 pub mod trilinear;
-pub mod winograd;
 
-pub use activation::leaky_relu;
-pub use conv2d::EqualConv2d;
+/// Leaky ReLU with slope 0.2, the activation of both networks (defined in
+/// [`crate::kernels::composed`], beside the fused kernels that apply it).
+pub use crate::kernels::composed::leaky_relu;
+pub use adain::AdaIn;
+pub use conv2d::{EqualConv2d, FoldedConv2d};
 pub use conv3d::EqualConv3d;
 pub use linear::EqualLinear;
-pub use norm::AdaIn;
 
 use candle_core::{Module, Result, Tensor};
 

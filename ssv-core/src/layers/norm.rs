@@ -1,50 +1,14 @@
-//! Normalisations: instance norm, AdaIN, PixelNorm, minibatch stddev (docs/method.md,
-//! "Networks"; supplementary Tables 4 and 5).
+//! Normalisations: instance norm, PixelNorm, minibatch stddev (docs/method.md, "Networks";
+//! supplementary Tables 4 and 5); AdaIN is [`super::adain`].
 //!
 //! All are compositions of differentiable candle ops, so they can be differentiated twice
 //! (instance norm and minibatch stddev sit inside V, under the WGAN-GP double backward).
-//! Per-channel scales are folded into one small `(B, C, 1)` factor before touching the full map:
-//! every full-size op saved is one pass forward and about two in the backward.
+//! Instance norm is defined with the fused kernels it falls back to
+//! ([`crate::kernels::composed`]) and re-exported here.
 
-use candle_core::{bail, Module, Result, Tensor, D};
-use candle_nn::{Init, VarBuilder};
+use candle_core::{bail, Result, Tensor, D};
 
-use super::linear::EqualLinear;
-
-pub const EPS: f64 = 1e-5;
-
-/// `xs` as (B, C, N) with N the flattened spatial axes, after checking there are some.
-fn flatten_spatial(xs: &Tensor, op: &str) -> Result<Tensor> {
-    if xs.rank() < 3 || xs.dims()[2..].iter().product::<usize>() == 0 {
-        bail!(
-            "{op}: expected a non-empty (B, C, ...) map, got {:?}",
-            xs.shape()
-        )
-    }
-    xs.reshape((xs.dim(0)?, xs.dim(1)?, ()))
-}
-
-/// `(x - mean) * scale / std + shift` per (sample, channel) of a (B, C, N) map; `scale` and
-/// `shift` are (B, C, 1) or absent.
-fn normalize(flat: &Tensor, scale: Option<&Tensor>, shift: Option<&Tensor>) -> Result<Tensor> {
-    let centered = flat.broadcast_sub(&flat.mean_keepdim(D::Minus1)?)?;
-    let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
-    let mut factor = (var + EPS)?.sqrt()?.recip()?;
-    if let Some(scale) = scale {
-        factor = factor.mul(scale)?;
-    }
-    let out = centered.broadcast_mul(&factor)?;
-    match shift {
-        Some(shift) => out.broadcast_add(shift),
-        None => Ok(out),
-    }
-}
-
-/// Instance norm without affine over every axis after (B, C): works for 2D (B, C, H, W) and
-/// 3D (B, C, D, H, W) maps. Biased variance, eps 1e-5 (PyTorch's InstanceNorm defaults).
-pub fn instance_norm(xs: &Tensor) -> Result<Tensor> {
-    normalize(&flatten_spatial(xs, "instance norm")?, None, None)?.reshape(xs.shape())
-}
+pub use crate::kernels::composed::{instance_norm, EPS};
 
 /// PixelNorm: `z / sqrt(mean(z^2) + 1e-8)` along the feature axis of (B, N).
 pub fn pixel_norm(zs: &Tensor) -> Result<Tensor> {
@@ -78,73 +42,12 @@ pub fn minibatch_stddev(xs: &Tensor, per_sample: bool) -> Result<Tensor> {
     Tensor::cat(&[&xs.contiguous()?, &std], 1)
 }
 
-/// Adaptive instance norm: instance norm, then per-channel gamma, beta from a linear map of the
-/// mapped style (bias initialised so that gamma = 1, beta = 0). 2D and 3D maps.
-#[derive(Debug, Clone)]
-pub struct AdaIn {
-    style: EqualLinear,
-    channels: usize,
-}
-
-impl AdaIn {
-    /// Tensor names: `style.weight` (2C, style_dim), `style.bias` (2C).
-    ///
-    /// A freshly created `style.bias` is set to `[1; C] ++ [0; C]`, so the layer starts as a
-    /// plain instance norm; a bias the builder already holds (a checkpoint, a shared `VarMap`)
-    /// is used as stored.
-    pub fn new(channels: usize, style_dim: usize, vb: VarBuilder) -> Result<Self> {
-        let vb = vb.pp("style");
-        if !vb.contains_tensor("bias") {
-            // No `Init` is piecewise constant: create the variable zeroed, then write the gamma
-            // half in place (the builder hands out the variable's own storage).
-            let bias = vb.get_with_hints(2 * channels, "bias", Init::Const(0.0))?;
-            bias.slice_set(&Tensor::ones(channels, bias.dtype(), bias.device())?, 0, 0)?;
-        }
-        let style = EqualLinear::new_with_bias(style_dim, 2 * channels, Init::Const(0.0), vb)?;
-        Ok(Self { style, channels })
-    }
-
-    /// `xs` (B, C, ...) 2D or 3D map, `w` (B, style_dim) mapped style.
-    pub fn forward(&self, xs: &Tensor, w: &Tensor) -> Result<Tensor> {
-        let flat = flatten_spatial(xs, "AdaIN")?;
-        let c = self.check(xs, w)?;
-        let gamma_beta = self.style.forward(w)?.unsqueeze(2)?;
-        let gamma = gamma_beta.narrow(1, 0, c)?;
-        // Contiguous, so the full-size broadcast add takes candle's fast path.
-        let beta = gamma_beta.narrow(1, c, c)?.contiguous()?;
-        normalize(&flat, Some(&gamma), Some(&beta))?.reshape(xs.shape())
-    }
-
-    /// `leaky_relu(self.forward(xs, w))`, the pair every AdaIN of S is followed by, as one
-    /// fused op with a fused backward on the CPU (see [`super::fused`]).
-    pub fn forward_leaky_relu(&self, xs: &Tensor, w: &Tensor) -> Result<Tensor> {
-        flatten_spatial(xs, "AdaIN")?;
-        let c = self.check(xs, w)?;
-        let gamma_beta = self.style.forward(w)?;
-        let gamma = gamma_beta.narrow(1, 0, c)?;
-        let beta = gamma_beta.narrow(1, c, c)?;
-        super::fused::adain_leaky_relu(xs, &gamma, &beta)
-    }
-
-    /// The channel count, after checking `xs` (B, C, ...) and `w` (B, style_dim) agree with it.
-    fn check(&self, xs: &Tensor, w: &Tensor) -> Result<usize> {
-        let (b, c) = (xs.dim(0)?, xs.dim(1)?);
-        if c != self.channels || w.rank() != 2 || w.dim(0)? != b {
-            bail!(
-                "AdaIN: expected a (B, {}, ...) map and a (B, style_dim) style, got {:?} and {:?}",
-                self.channels,
-                xs.shape(),
-                w.shape()
-            )
-        }
-        Ok(c)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::layers::AdaIn;
     use candle_core::{DType, Device, Var};
+    use candle_nn::VarBuilder;
     use candle_nn::VarMap;
     use std::collections::HashMap;
 

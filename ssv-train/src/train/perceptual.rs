@@ -15,11 +15,8 @@ use candle_core::{DType, Device, Result, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use ssv_core::layers::{
-    bilinear,
-    conv2d::{conv2d, conv2d_with_bias},
-    leaky_relu,
-};
+use ssv_core::kernels::conv2d::{conv2d, conv2d_with_bias};
+use ssv_core::layers::{bilinear, leaky_relu};
 
 use crate::config::PerceptualConfig;
 

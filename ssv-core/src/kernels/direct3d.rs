@@ -1,5 +1,5 @@
-//! S's 3D convolutions (stride 1, cubic kernel; docs/method.md, "Networks") on conv2d's
-//! direct AVX-512 kernels, for f32 on the CPU: [`super::conv3d`] routes here when
+//! S's 3D convolutions (stride 1, cubic kernel; docs/method.md, "Networks") on the direct
+//! AVX-512 kernels of `avx512::direct`, for f32 on the CPU: [`super::conv3d`] routes here when
 //! [`supports`] says so.
 //!
 //! In a zero-padded (Cin, Dp, Hp, Wp) volume, output (z, y, x) reads tap (ci, dz, dy, dx) at
@@ -17,9 +17,12 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::avx512::direct;
+use super::avx512::gather_gemm::{self, transposed};
 use super::bias::add_in_place;
-use super::conv2d::{biased_backward, direct, flipped_kernel, weight_grad_group, Kind};
-use super::gather_gemm::{self, transposed};
+use super::drivers::weight_grad_group;
+use super::layout::flipped_kernel;
+use super::partials::{biased_backward, Kind};
 
 /// Whether [`conv3d`] takes this convolution: f32 on a CPU with AVX-512, a cubic kernel and
 /// padding below its size (the input gradient pads by `k - 1 - p`).
@@ -492,8 +495,8 @@ impl CustomOp3 for BiasedConv3d {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::conv2d::tests::{assert_close, flat, in_pool, tensor, values};
-    use crate::layers::conv3d::{conv3d as conv3d_any, scaled_conv3d_with_bias};
+    use crate::kernels::conv3d::{conv3d as conv3d_any, scaled_conv3d_with_bias};
+    use crate::test_support::{assert_close, flat, in_pool, tensor, values};
     use candle_core::Var;
 
     /// The direct path (f32) against the stacked-taps formulation in f64 (itself checked

@@ -16,9 +16,8 @@ use rayon::prelude::*;
 use std::cell::Cell;
 use std::mem::MaybeUninit;
 
-use super::activation::leaky_relu;
-use super::conv2d::{with_flag_set, FoldedConv2d};
-use super::norm::{instance_norm, EPS};
+use super::composed::{instance_norm, leaky_relu, EPS};
+use super::flag::with_flag_set;
 
 const SLOPE: f64 = 0.2;
 
@@ -53,12 +52,6 @@ pub fn instance_norm_leaky_relu(xs: &Tensor) -> Result<Tensor> {
     } else {
         leaky_relu(&instance_norm(xs)?)
     }
-}
-
-/// `leaky_relu(instance_norm(conv(xs)))`. The conv bias is dropped: a per-channel constant is
-/// removed exactly by the instance norm's mean subtraction, so adding it would be wasted work.
-pub fn conv2d_instance_norm_leaky_relu(xs: &Tensor, conv: &FoldedConv2d) -> Result<Tensor> {
-    instance_norm_leaky_relu(&conv.conv(xs)?)
 }
 
 /// AdaIN then leaky ReLU 0.2: `leaky_relu(gamma * instance_norm(xs) + beta)` with `gamma`,

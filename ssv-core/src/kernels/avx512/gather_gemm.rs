@@ -18,13 +18,13 @@ const STREAM: usize = 256;
 
 /// Whether [`gather_gemm`] takes `n` output channels: whole 16-wide vectors of them, on a CPU
 /// with AVX-512.
-pub(super) fn supports(n: usize) -> bool {
+pub(crate) fn supports(n: usize) -> bool {
     n > 0 && n.is_multiple_of(16) && is_x86_feature_detected!("avx512f")
 }
 
 /// `out[i * n + c] = sum_s src[fixed[i] + stream[s]] * b[s * n + c]` for i < fixed.len() and
 /// c < n, which [`supports`] must accept.
-pub(super) fn gather_gemm(
+pub(crate) fn gather_gemm(
     src: &[f32],
     fixed: &[usize],
     stream: &[usize],
@@ -45,7 +45,7 @@ pub(super) fn gather_gemm(
 /// A convolution's forward pass on [`gather_gemm`]: every output position (`bases`, image
 /// after image, `positions` per image) by every tap (`offsets`), with `wt` the weight
 /// transposed to (taps, n); the result channels first, (batch, n, positions).
-pub(super) fn convolve(
+pub(crate) fn convolve(
     src: &[f32],
     offsets: &[usize],
     bases: &[usize],
@@ -65,7 +65,7 @@ pub(super) fn convolve(
 /// A convolution's weight gradient on [`gather_gemm`], times `scale`: every tap (`offsets`) by
 /// every output position (`bases`), from the output gradient `grad` (batch, n, positions);
 /// the result (n, taps), the weight's layout.
-pub(super) fn weight_gradient(
+pub(crate) fn weight_gradient(
     src: &[f32],
     offsets: &[usize],
     bases: &[usize],
@@ -235,7 +235,7 @@ unsafe fn tile<const ROWS: usize, const VECS: usize>(
 
 /// `scale` times the (rows, cols) matrix `src`, transposed: (cols, rows). Whole 16 x 16
 /// blocks are transposed in registers, the edges element by element.
-pub(super) fn transposed(src: &[f32], rows: usize, cols: usize, scale: f32) -> Vec<f32> {
+pub(crate) fn transposed(src: &[f32], rows: usize, cols: usize, scale: f32) -> Vec<f32> {
     let mut dst = vec![0f32; rows * cols];
     transpose_into(src, rows, cols, scale, &mut dst);
     dst

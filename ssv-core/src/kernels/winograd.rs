@@ -21,7 +21,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::conv2d::{gemm_threads, matmul, View};
+use super::gemm::{gemm_threads, matmul, View};
 
 /// Transformed-input and GEMM-output buffers are sized for this many floats per chunk of
 /// tiles (16 MiB): large enough for GEMMs hundreds of columns wide, small enough to stay
@@ -260,7 +260,7 @@ fn store_tile(dst: &mut [f32], (h, w): (usize, usize), (y0, x0): (usize, usize),
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::conv2d::tests::{assert_close, values};
+    use crate::test_support::{assert_close, values};
     use candle_core::Device;
 
     /// Naive f64 correlation with zero padding 1, the independent reference.

@@ -1,8 +1,8 @@
 //! The fused kernels against the composed candle ops, finite differences and naive loops.
 
 use super::*;
-use crate::layers::conv2d::tests::{assert_close, finite_diff, flat, tensor, values};
-use crate::layers::conv2d::EqualConv2d;
+use crate::layers::EqualConv2d;
+use crate::test_support::{assert_close, finite_diff, flat, tensor, values};
 use candle_core::{Device, Module, Var};
 use candle_nn::{VarBuilder, VarMap};
 
@@ -189,7 +189,11 @@ fn conv_block_matches_composed_ops() {
         .unwrap();
     let x = tensor(&values(2 * 3 * 6 * 5, 4), &[2, 3, 6, 5]);
     let want = naive(&flat(&conv.forward(&x).unwrap()), 30);
-    let got = conv2d_instance_norm_leaky_relu(&x, &conv.folded().unwrap()).unwrap();
+    let got = conv
+        .folded()
+        .unwrap()
+        .forward_instance_norm_leaky_relu(&x)
+        .unwrap();
     assert_eq!(got.dims(), &[2, 4, 6, 5]);
     assert_close(&flat(&got), &want, 1e-10, "conv block");
 }

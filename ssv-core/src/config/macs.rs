@@ -8,7 +8,7 @@
 //! as is customary. With `skip_first_block` the released network's effective graph is
 //! counted: its second stem on the pooled image, and no first block (see `VConfig`).
 
-use crate::config::VConfig;
+use super::VConfig;
 
 /// One layer's MACs per image, named as its tensors are (`blocks.0.conv1`, `azimuth.fc`, ...).
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -5,7 +5,7 @@
 //! (0, 2, 3...), a strided single-threaded reduction and a visible share of a training
 //! iteration (docs/performance.md). [`channel_sum`] reads each (b, c) plane once,
 //! contiguously, with the channels in parallel; the convolutions add their bias in place (see
-//! [`add_in_place`]) and use it for the bias gradient.
+//! `add_in_place`) and use it for the bias gradient.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, WithDType};
@@ -105,7 +105,7 @@ fn plane_sum<T: WithDType>(x: &[T]) -> T {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::conv2d::tests::{assert_close, flat, tensor, values};
+    use crate::test_support::{assert_close, flat, tensor, values};
     use candle_core::Var;
 
     #[test]

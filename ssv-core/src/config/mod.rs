@@ -3,6 +3,8 @@
 //! Every size lives here, so a checkpoint's metadata (the whole [`ModelConfig`] as JSON) is
 //! enough to rebuild its networks.
 
+pub mod macs;
+
 use serde::{Deserialize, Serialize};
 
 /// Sizes of the viewpoint network V (supplementary Table 4; docs/method.md, "Networks").
@@ -33,7 +35,7 @@ impl VConfig {
     /// normalisations and activations are O(activations) and not counted). With
     /// `skip_first_block` the skipped block is not computed and the stem runs on the pooled image.
     pub fn macs_per_image(&self) -> u64 {
-        crate::macs::v_layer_macs(self).iter().map(|l| l.macs).sum()
+        macs::v_layer_macs(self).iter().map(|l| l.macs).sum()
     }
 }
 
