@@ -77,11 +77,18 @@ impl fmt::Display for TensorReport {
     }
 }
 
-/// Why a checkpoint could not be read or written. Every variant names the file.
+/// Why a checkpoint could not be read or written. Every variant names the file. A variant
+/// with a `source` leaves it out of its message: `source()` returns it, so that a report of the
+/// whole chain names it once.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("{path}: {source}")]
+    #[error("{path}: cannot read the checkpoint")]
     Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: cannot write the checkpoint")]
+    Write {
         path: PathBuf,
         source: std::io::Error,
     },
@@ -101,7 +108,7 @@ pub enum CheckpointError {
         preset: String,
         report: TensorReport,
     },
-    #[error("{path}: {source}")]
+    #[error("{path}: the tensors cannot be read")]
     Candle {
         path: PathBuf,
         source: candle_core::Error,
@@ -368,7 +375,7 @@ impl Checkpoint {
             },
             other => other,
         })?;
-        write_atomic(path, &bytes).map_err(|source| CheckpointError::Io {
+        write_atomic(path, &bytes).map_err(|source| CheckpointError::Write {
             path: path.into(),
             source,
         })

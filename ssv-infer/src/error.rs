@@ -6,6 +6,13 @@ use std::path::PathBuf;
 use ssv_core::CheckpointError;
 
 /// Why an image could not be read.
+///
+/// ```
+/// use ssv_infer::{preprocess::load_image, ImageErrorKind, InferError};
+/// let err = load_image("Cargo.toml").unwrap_err();
+/// assert!(matches!(err, InferError::Image { kind: ImageErrorKind::NotAnImage, .. }));
+/// assert_eq!(ImageErrorKind::NotAnImage.to_string(), "not an image");
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ImageErrorKind {
     /// The file could not be opened or read.
@@ -34,6 +41,17 @@ impl fmt::Display for ImageErrorKind {
 
 /// Every error of the library's public functions. Each names what it is about: the file when
 /// there is one, else the input.
+///
+/// ```
+/// use ssv_infer::{InferError, Predictor};
+/// match Predictor::load("no-such-model.safetensors") {
+///     Err(InferError::Checkpoint(e)) => assert!(e.to_string().contains("no-such-model")),
+///     other => panic!("{other:?}"),
+/// }
+/// let predictor = Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// let err = predictor.predict_rgb8(&[0; 5], 2, 2).unwrap_err();
+/// assert!(matches!(err, InferError::Input(_)), "{err}");
+/// ```
 #[derive(Debug, thiserror::Error)]
 pub enum InferError {
     /// The checkpoint could not be read or does not match its config (the error names the file).
@@ -41,7 +59,7 @@ pub enum InferError {
     #[error(transparent)]
     Checkpoint(Box<CheckpointError>),
     /// The checkpoint was read but V could not be built from it.
-    #[error("{path}: cannot build the viewpoint network: {source}")]
+    #[error("{path}: cannot build the viewpoint network")]
     Model {
         path: PathBuf,
         source: candle_core::Error,
@@ -99,53 +117,65 @@ impl InferError {
     }
 }
 
-/// `error` and its causes as one line, `message: cause: ...`, leaving out each cause that the
-/// text before it already says: the typed errors of these crates name their source in their
-/// own message, so the plain chain (anyhow's `{:#}`) would print it twice.
+/// `error` and its causes as one line, `message: cause: ...` (what anyhow's `{:#}` prints).
+/// The errors of these crates leave their source out of their own message, so each cause
+/// appears once.
+///
+/// ```
+/// use ssv_infer::error::error_chain;
+///
+/// let err = ssv_infer::Predictor::load("missing.safetensors").unwrap_err();
+/// let line = error_chain(&err);
+/// assert!(line.starts_with("missing.safetensors: cannot read the checkpoint: "), "{line}");
+/// ```
 pub fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
     let mut line = error.to_string();
     let mut cause = error.source();
     while let Some(e) = cause {
-        let text = e.to_string();
-        if !line.contains(&text) {
-            line.push_str(": ");
-            line.push_str(&text);
-        }
+        line.push_str(": ");
+        line.push_str(&e.to_string());
         cause = e.source();
     }
     line
 }
 
 #[cfg(test)]
-mod error_chain_tests {
-    use super::error_chain;
+mod tests {
+    use super::*;
 
-    #[derive(Debug, thiserror::Error)]
-    #[error("{path}: {source}")]
-    struct Named {
-        path: String,
-        source: std::io::Error,
+    /// Every error of the library whose `source()` is set leaves it out of its own message.
+    #[test]
+    fn messages_do_not_repeat_their_source() {
+        let io = || std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let errors: Vec<Box<dyn std::error::Error>> = vec![
+            Box::new(InferError::Model {
+                path: "m.safetensors".into(),
+                source: candle_core::Error::Msg("bad shape".into()),
+            }),
+            Box::new(InferError::from(CheckpointError::Io {
+                path: "m.safetensors".into(),
+                source: io(),
+            })),
+            Box::new(CheckpointError::Write {
+                path: "m.safetensors".into(),
+                source: io(),
+            }),
+        ];
+        for e in &errors {
+            let source = e.source().expect("a source").to_string();
+            assert!(!e.to_string().contains(&source), "{e} repeats {source}");
+        }
     }
 
-    #[derive(Debug, thiserror::Error)]
-    #[error("loading the model")]
-    struct Outer(#[source] Named);
-
     #[test]
-    fn a_cause_already_in_the_message_is_not_repeated() {
-        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
-        let named = Named {
+    fn the_chain_names_each_cause_once() {
+        let err = InferError::from(CheckpointError::Io {
             path: "m.safetensors".into(),
-            source: io,
-        };
-        assert_eq!(error_chain(&named), "m.safetensors: no such file");
-        // A cause the message does not say is kept.
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        });
         assert_eq!(
-            error_chain(&Outer(Named {
-                path: "m.safetensors".into(),
-                source: std::io::Error::other("denied"),
-            })),
-            "loading the model: m.safetensors: denied"
+            error_chain(&err),
+            "m.safetensors: cannot read the checkpoint: no such file"
         );
     }
 }

@@ -10,9 +10,19 @@ use std::io;
 use std::path::{Path, PathBuf};
 
 /// Extensions that mark an image file inside a folder.
+///
+/// ```
+/// assert!(ssv_infer::inputs::IMAGE_EXTENSIONS.contains(&"png"));
+/// ```
 pub const IMAGE_EXTENSIONS: [&str; 8] = ["jpg", "jpeg", "png", "webp", "bmp", "gif", "tif", "tiff"];
 
 /// One image to predict on.
+///
+/// ```
+/// let (inputs, _) = ssv_infer::inputs::collect(&["assets/samples".into()], false);
+/// assert_eq!(inputs[0].path, std::path::Path::new("assets/samples/00000.png"));
+/// assert_eq!(inputs[0].relative, std::path::Path::new("00000.png"));
+/// ```
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Input {
     pub path: PathBuf,
@@ -22,12 +32,27 @@ pub struct Input {
 }
 
 /// A PATH (or an entry below it) that could not be read.
+///
+/// ```
+/// let (inputs, errors) = ssv_infer::inputs::collect(&["no-such-folder".into()], false);
+/// assert!(inputs.is_empty());
+/// assert_eq!(errors[0].path, std::path::Path::new("no-such-folder"));
+/// assert_eq!(errors[0].error.kind(), std::io::ErrorKind::NotFound);
+/// ```
 #[derive(Debug)]
 pub struct InputError {
     pub path: PathBuf,
     pub error: io::Error,
 }
 
+/// Whether `path`'s extension, in any case, is one of [`IMAGE_EXTENSIONS`].
+///
+/// ```
+/// use std::path::Path;
+/// use ssv_infer::inputs::is_image_name;
+/// assert!(is_image_name(Path::new("faces/A.JPG")));
+/// assert!(!is_image_name(Path::new("notes.txt")));
+/// ```
 pub fn is_image_name(path: &Path) -> bool {
     path.extension()
         .and_then(|e| e.to_str())
@@ -35,6 +60,14 @@ pub fn is_image_name(path: &Path) -> bool {
 }
 
 /// The images named by `paths`, and the paths that could not be read.
+///
+/// ```
+/// use ssv_infer::inputs::collect;
+/// let (inputs, errors) = collect(&["assets/samples".into(), "Cargo.toml".into()], false);
+/// // The folder's images sorted by path, then the file as given, whatever its name.
+/// assert_eq!(inputs.last().unwrap().relative, std::path::Path::new("Cargo.toml"));
+/// assert!(inputs.len() > 1 && errors.is_empty());
+/// ```
 pub fn collect(paths: &[PathBuf], recursive: bool) -> (Vec<Input>, Vec<InputError>) {
     let mut inputs = Vec::new();
     let mut errors = Vec::new();

@@ -19,7 +19,7 @@
 //! about. [`Predictor`] is `Send + Sync`: load it once and share it between threads.
 //!
 //! The `ssv-infer` binary (`src/main.rs`) is a thin command line over this library, built from
-//! the [`cli`] module of the default `cli` feature. An application that embeds the predictor
+//! the `cli` module of the default `cli` feature. An application that embeds the predictor
 //! depends on `ssv-infer` with `default-features = false`, which leaves out the command line's
 //! argument parsing, progress bars and allocator; `examples/embed.rs` shows it end to end.
 //!
@@ -27,7 +27,10 @@
 //! [`threads::pin_rayon_thread_count`] first thing in `main`): without it candle counts the
 //! cores anew, from `/proc/cpuinfo`, on every matrix product (docs/performance.md).
 
+/// The `ssv-infer` binary's implementation, public only for `src/main.rs` (and the `ssv-train`
+/// binary's shared help checks); not part of the library's API.
 #[cfg(feature = "cli")]
+#[doc(hidden)]
 pub mod cli;
 pub mod error;
 pub mod inputs;

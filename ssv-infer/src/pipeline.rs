@@ -12,6 +12,20 @@ use crate::preprocess::load_image;
 use crate::{Prediction, Predictor};
 
 /// A successfully predicted file.
+///
+/// ```
+/// use ssv_infer::{inputs::collect, pipeline::predict_files, Predictor};
+/// let predictor = Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// let (inputs, _) = collect(&["assets/samples".into()], false);
+/// let mut predicted = 0;
+/// for batch in predict_files(&predictor, &inputs, 4, false) {
+///     for outcome in batch {
+///         assert!(outcome.unwrap().image.is_none(), "images are kept only when asked for");
+///         predicted += 1;
+///     }
+/// }
+/// assert_eq!(predicted, inputs.len());
+/// ```
 #[derive(Debug, Clone)]
 pub struct Predicted {
     pub prediction: Prediction,
@@ -19,9 +33,32 @@ pub struct Predicted {
     pub image: Option<DynamicImage>,
 }
 
+/// One file's result: its prediction, or the error that names it.
+///
+/// ```
+/// use ssv_infer::{inputs::Input, pipeline::predict_files, Predictor};
+/// let predictor = Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// let input = Input { path: "Cargo.toml".into(), relative: "Cargo.toml".into() };
+/// let outcomes: Vec<_> = predict_files(&predictor, &[input], 1, false).flatten().collect();
+/// assert!(outcomes[0].as_ref().unwrap_err().to_string().starts_with("Cargo.toml: "));
+/// ```
 pub type Outcome = Result<Predicted, InferError>;
 
 /// Batches of outcomes for `inputs.chunks(batch_size)`, in order.
+///
+/// ```
+/// use ssv_infer::{inputs::collect, pipeline::predict_files, Predictor};
+/// let predictor = Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// let (inputs, _) = collect(&["assets/samples".into()], false);
+/// let mut predicted = 0;
+/// for batch in predict_files(&predictor, &inputs, 2, false) {
+///     for outcome in batch {
+///         assert!(outcome.unwrap().image.is_none(), "images are kept only when asked for");
+///         predicted += 1;
+///     }
+/// }
+/// assert_eq!(predicted, inputs.len());
+/// ```
 pub fn predict_files<'a>(
     predictor: &'a Predictor,
     inputs: &'a [Input],

@@ -17,6 +17,15 @@ use crate::preprocess;
 type Result<T> = std::result::Result<T, InferError>;
 
 /// One angle's raw head outputs.
+///
+/// ```
+/// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// # let image = ssv_infer::preprocess::load_image("assets/samples/00000.png").unwrap();
+/// let azimuth = predictor.predict(&image).unwrap().head.azimuth;
+/// // A log-softmax over (cos^2, sin^2): the two shares add up to one.
+/// let [log_cos2, log_sin2] = azimuth.log_ccss;
+/// assert!((log_cos2.exp() + log_sin2.exp() - 1.0).abs() < 1e-4);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AngleOutputs {
     /// `(log cos^2, log sin^2)`, a log-softmax.
@@ -26,6 +35,14 @@ pub struct AngleOutputs {
 }
 
 /// Everything V outputs for one image.
+///
+/// ```
+/// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// # let image = ssv_infer::preprocess::load_image("assets/samples/00000.png").unwrap();
+/// let head = predictor.predict(&image).unwrap().head;
+/// assert_eq!(head.style.len(), predictor.config().v.style_dim);
+/// assert!(head.score.is_finite());
+/// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HeadOutputs {
     /// The real/fake critic score.
@@ -61,6 +78,13 @@ pub struct Prediction {
 
 impl Prediction {
     /// The calibrated viewpoint if there is one, else the raw one.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// # let image = ssv_infer::preprocess::load_image("assets/samples/00000.png").unwrap();
+    /// let prediction = predictor.predict(&image).unwrap();
+    /// assert_eq!(prediction.viewpoint(), prediction.calibrated.unwrap_or(prediction.raw));
+    /// ```
     pub fn viewpoint(&self) -> Viewpoint {
         self.calibrated.unwrap_or(self.raw)
     }
@@ -111,23 +135,38 @@ impl Predictor {
     }
 
     /// As [`Self::load`] onto `device` (a CUDA device with the `cuda` feature).
+    ///
+    /// ```
+    /// use candle_core::Device;
+    /// let predictor =
+    ///     ssv_infer::Predictor::load_on("assets/heads-mini.safetensors", &Device::Cpu).unwrap();
+    /// assert!(predictor.device().is_cpu());
+    /// ```
     pub fn load_on(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let path = path.as_ref();
-        Self::from_checkpoint(Checkpoint::load(path, device)?).map_err(|e| match e {
-            InferError::Network(source) => InferError::Model {
-                path: path.into(),
-                source,
-            },
-            other => other,
+        Self::build(Checkpoint::load(path, device)?).map_err(|source| InferError::Model {
+            path: path.into(),
+            source,
         })
     }
 
     /// Builds V from a checkpoint's `v.` tensors, on the device they live on.
+    ///
+    /// ```
+    /// let checkpoint = ssv_core::Checkpoint::load(
+    ///     "assets/heads-mini.safetensors",
+    ///     &candle_core::Device::Cpu,
+    /// )
+    /// .unwrap();
+    /// let predictor = ssv_infer::Predictor::from_checkpoint(checkpoint).unwrap();
+    /// assert_eq!(predictor.resolution(), 32);
+    /// ```
     pub fn from_checkpoint(checkpoint: Checkpoint) -> Result<Self> {
-        let net = checkpoint
-            .viewpoint_net()
-            .and_then(|net| net.freeze())
-            .map_err(InferError::Network)?;
+        Self::build(checkpoint).map_err(InferError::Network)
+    }
+
+    fn build(checkpoint: Checkpoint) -> candle_core::Result<Self> {
+        let net = checkpoint.viewpoint_net()?.freeze()?;
         let device = checkpoint
             .tensors
             .values()
@@ -142,32 +181,65 @@ impl Predictor {
     }
 
     /// The networks' configuration the checkpoint was saved with (its preset and sizes).
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// assert_eq!(predictor.config().v.resolution, 32);
+    /// ```
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
 
     /// The calibration stored in the checkpoint (`ssv-train calibrate`), if any.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// assert!(predictor.calibration().is_some(), "the bundled model is calibrated");
+    /// ```
     pub fn calibration(&self) -> Option<&Calibration> {
         self.calibration.as_ref()
     }
 
     /// Where V's weights live.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// assert!(predictor.device().is_cpu());
+    /// ```
     pub fn device(&self) -> &Device {
         &self.device
     }
 
     /// Side of the square images V reads.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// assert_eq!(predictor.resolution(), 32);
+    /// ```
     pub fn resolution(&self) -> u32 {
         self.config.v.resolution as u32
     }
 
     /// The RGB image V sees (see [`preprocess`]): what [`Self::predict_prepared`] takes.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// let photo = image::DynamicImage::new_rgb8(640, 480);
+    /// assert_eq!(predictor.prepare(&photo).unwrap().dimensions(), (32, 32));
+    /// ```
     pub fn prepare(&self, image: &DynamicImage) -> Result<RgbImage> {
         preprocess::prepare(image, self.resolution())
     }
 
     /// The viewpoint of the object in `image`, any size and colour type: its centre square is
     /// resized to V's resolution (see [`preprocess`]).
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// let image = ssv_infer::preprocess::load_image("assets/samples/00001.png").unwrap();
+    /// let [azimuth, elevation, tilt] = predictor.predict(&image).unwrap().viewpoint().to_deg();
+    /// assert!([azimuth, elevation, tilt].iter().all(|a| a.is_finite()));
+    /// ```
     pub fn predict(&self, image: &DynamicImage) -> Result<Prediction> {
         let mut predictions = self.predict_batch(std::slice::from_ref(image))?;
         predictions
@@ -202,6 +274,19 @@ impl Predictor {
     /// Predicts a batch at once; preprocessing runs in parallel. Each image's prediction is
     /// the same as alone up to float rounding: V's inference graph is batch-invariant, and the
     /// convolution kernels it picks depend on the batch size.
+    ///
+    /// ```
+    /// use ssv_infer::preprocess::load_image;
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// let images: Vec<_> = ["00000", "00001", "00002"]
+    ///     .iter()
+    ///     .map(|n| load_image(format!("assets/samples/{n}.png")).unwrap())
+    ///     .collect();
+    /// let batch = predictor.predict_batch(&images).unwrap();
+    /// let alone = predictor.predict(&images[1]).unwrap();
+    /// let (a, b) = (batch[1].raw.to_deg(), alone.raw.to_deg());
+    /// assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-3), "{a:?} {b:?}");
+    /// ```
     pub fn predict_batch(&self, images: &[DynamicImage]) -> Result<Vec<Prediction>> {
         let prepared = images
             .par_iter()
@@ -211,6 +296,14 @@ impl Predictor {
     }
 
     /// Predicts on images already at V's resolution.
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// # let image = ssv_infer::preprocess::load_image("assets/samples/00000.png").unwrap();
+    /// let prepared = predictor.prepare(&image).unwrap();
+    /// let predictions = predictor.predict_prepared(&[prepared]).unwrap();
+    /// assert_eq!(predictions[0], predictor.predict(&image).unwrap());
+    /// ```
     pub fn predict_prepared(&self, images: &[RgbImage]) -> Result<Vec<Prediction>> {
         if images.is_empty() {
             return Ok(Vec::new());
@@ -227,6 +320,15 @@ impl Predictor {
     }
 
     /// Predicts on a (B, 3, R, R) tensor of values in [-1, 1].
+    ///
+    /// ```
+    /// # let predictor = ssv_infer::Predictor::load("assets/heads-mini.safetensors").unwrap();
+    /// # let image = ssv_infer::preprocess::load_image("assets/samples/00000.png").unwrap();
+    /// let prepared = predictor.prepare(&image).unwrap();
+    /// let tensor = ssv_infer::preprocess::to_tensor(&[prepared], predictor.device()).unwrap();
+    /// let predictions = predictor.predict_tensor(&tensor).unwrap();
+    /// assert_eq!(predictions[0], predictor.predict(&image).unwrap());
+    /// ```
     pub fn predict_tensor(&self, images: &Tensor) -> Result<Vec<Prediction>> {
         let out = self.net.predict(images)?;
         Ok(self.decode(&out)?)

@@ -30,13 +30,33 @@ use image::{
 use crate::error::{ImageErrorKind, InferError};
 
 /// Largest width or height decoded.
+///
+/// ```
+/// assert_eq!(ssv_infer::preprocess::limits().max_image_width, Some(ssv_infer::preprocess::MAX_SIDE));
+/// ```
 pub const MAX_SIDE: u32 = 16384;
 /// Largest decoded image, in bytes; a decompression bomb hits this before any allocation.
+///
+/// ```
+/// use ssv_infer::preprocess::{limits, MAX_DECODED_BYTES};
+/// assert_eq!(limits().max_alloc, Some(MAX_DECODED_BYTES));
+/// ```
 pub const MAX_DECODED_BYTES: u64 = 512 << 20;
 /// Largest file read (compressed images are smaller than their decoded size).
+///
+/// ```
+/// use ssv_infer::preprocess::{MAX_DECODED_BYTES, MAX_FILE_BYTES};
+/// // A file may be larger than the image it decodes to (metadata, an embedded video).
+/// assert!(MAX_FILE_BYTES > MAX_DECODED_BYTES);
+/// ```
 pub const MAX_FILE_BYTES: u64 = 1 << 30;
 
 /// The decoder limits [`load_image`] applies.
+///
+/// ```
+/// let limits = ssv_infer::preprocess::limits();
+/// assert_eq!(limits.max_image_height, Some(ssv_infer::preprocess::MAX_SIDE));
+/// ```
 pub fn limits() -> Limits {
     let mut limits = Limits::default();
     limits.max_image_width = Some(MAX_SIDE);
@@ -47,6 +67,16 @@ pub fn limits() -> Limits {
 
 /// Reads and decodes an image file of any format the `image` crate knows, chosen by content,
 /// not by extension, within [`limits`]; EXIF orientation is applied. Errors name the file.
+///
+/// ```
+/// use ssv_infer::{preprocess::load_image, ImageErrorKind, InferError};
+/// let image = load_image("assets/samples/00000.png").unwrap();
+/// assert_eq!((image.width(), image.height()), (64, 64));
+/// match load_image("Cargo.toml") {
+///     Err(InferError::Image { kind, .. }) => assert_eq!(kind, ImageErrorKind::NotAnImage),
+///     other => panic!("{other:?}"),
+/// }
+/// ```
 pub fn load_image(path: impl AsRef<Path>) -> std::result::Result<DynamicImage, InferError> {
     let path = path.as_ref();
     let io_error = |e: std::io::Error| InferError::image(path, ImageErrorKind::Io, e);
@@ -63,6 +93,15 @@ pub fn load_image(path: impl AsRef<Path>) -> std::result::Result<DynamicImage, I
 
 /// As [`load_image`] on a file's bytes; `path` names the image in errors (and its extension
 /// identifies TGA, the one format without a signature).
+///
+/// ```
+/// use std::path::Path;
+/// use ssv_infer::preprocess::decode_image;
+/// let bytes = std::fs::read("assets/samples/00000.png").unwrap();
+/// assert!(decode_image(&bytes, Path::new("00000.png")).is_ok());
+/// let err = decode_image(&bytes[..bytes.len() / 2], Path::new("half.png")).unwrap_err();
+/// assert!(err.to_string().starts_with("half.png: "), "{err}");
+/// ```
 pub fn decode_image(bytes: &[u8], path: &Path) -> std::result::Result<DynamicImage, InferError> {
     let fail = |kind, detail: String| InferError::image(path, kind, detail);
     if bytes.is_empty() {
@@ -113,6 +152,14 @@ fn ends_entropy_data(bytes: &[u8], i: usize) -> bool {
 /// entropy-coded data after each start-of-scan is searched for the next marker (`FF` followed
 /// by anything but the stuffing byte `00` or a restart marker `D0`-`D7`). Data after the EOI
 /// (e.g. the video of a "motion photo") is ignored.
+///
+/// ```
+/// use ssv_infer::preprocess::jpeg_is_complete;
+/// // Start of image, a 1-byte comment segment, end of image.
+/// assert!(jpeg_is_complete(&[0xFF, 0xD8, 0xFF, 0xFE, 0x00, 0x03, b'x', 0xFF, 0xD9]));
+/// // The same file cut inside the comment.
+/// assert!(!jpeg_is_complete(&[0xFF, 0xD8, 0xFF, 0xFE, 0x00, 0x03]));
+/// ```
 pub fn jpeg_is_complete(bytes: &[u8]) -> bool {
     let mut i = 2; // after SOI
     loop {
@@ -161,12 +208,26 @@ fn classify_error(e: ImageError) -> (ImageErrorKind, String) {
 }
 
 /// The centre square of an image: `(x, y, side)`.
+///
+/// ```
+/// use ssv_infer::preprocess::centre_square;
+/// assert_eq!(centre_square(640, 480), (80, 0, 480));
+/// // An odd margin leaves the extra pixel at the bottom.
+/// assert_eq!(centre_square(3, 6), (0, 1, 3));
+/// ```
 pub fn centre_square(width: u32, height: u32) -> (u32, u32, u32) {
     let side = width.min(height);
     ((width - side) / 2, (height - side) / 2, side)
 }
 
 /// Steps 1-3 of the module doc: the 8-bit RGB image V sees, `resolution` pixels square.
+///
+/// ```
+/// let photo = image::DynamicImage::new_rgb8(640, 480);
+/// let prepared = ssv_infer::preprocess::prepare(&photo, 32).unwrap();
+/// assert_eq!(prepared.dimensions(), (32, 32));
+/// assert!(ssv_infer::preprocess::prepare(&photo, 0).is_err());
+/// ```
 pub fn prepare(image: &DynamicImage, resolution: u32) -> std::result::Result<RgbImage, InferError> {
     let (width, height) = image.dimensions();
     if width == 0 || height == 0 || resolution == 0 {
@@ -187,6 +248,14 @@ pub fn prepare(image: &DynamicImage, resolution: u32) -> std::result::Result<Rgb
 }
 
 /// 8-bit RGB with alpha composited over black (step 2 of the module doc).
+///
+/// ```
+/// use image::{DynamicImage, Rgba, RgbaImage};
+/// // Half-transparent: every colour at about half its value.
+/// let pixel = RgbaImage::from_pixel(1, 1, Rgba([200, 100, 50, 128]));
+/// let rgb = ssv_infer::preprocess::to_rgb8_over_black(&DynamicImage::ImageRgba8(pixel));
+/// assert_eq!(rgb.get_pixel(0, 0).0, [100, 50, 25]);
+/// ```
 pub fn to_rgb8_over_black(image: &DynamicImage) -> RgbImage {
     if !image.color().has_alpha() {
         return image.to_rgb8();
@@ -203,6 +272,16 @@ pub fn to_rgb8_over_black(image: &DynamicImage) -> RgbImage {
 }
 
 /// Step 4: a batch of equally sized RGB images as a (B, 3, H, W) f32 tensor in [-1, 1].
+///
+/// ```
+/// use image::{Rgb, RgbImage};
+/// let white = RgbImage::from_pixel(2, 2, Rgb([255, 255, 255]));
+/// let black = RgbImage::new(2, 2);
+/// let t = ssv_infer::preprocess::to_tensor(&[white, black], &candle_core::Device::Cpu).unwrap();
+/// assert_eq!(t.dims(), &[2, 3, 2, 2]);
+/// let values: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+/// assert!(values[..12].iter().all(|&v| v == 1.0) && values[12..].iter().all(|&v| v == -1.0));
+/// ```
 pub fn to_tensor(images: &[RgbImage], device: &Device) -> std::result::Result<Tensor, InferError> {
     let Some(first) = images.first() else {
         return Err(InferError::Input("to_tensor: no images".into()));

@@ -13,6 +13,12 @@ use std::ffi::OsString;
 /// The `RAYON_NUM_THREADS` to set given its current value: none if the user chose one, else
 /// rayon's own default, the available parallelism, so that the pool is the size it would have
 /// been.
+///
+/// ```
+/// use ssv_infer::threads::rayon_thread_count;
+/// assert_eq!(rayon_thread_count(Some("3".into())), None);
+/// assert!(rayon_thread_count(None).unwrap().parse::<usize>().unwrap() >= 1);
+/// ```
 pub fn rayon_thread_count(current: Option<OsString>) -> Option<String> {
     match current {
         Some(_) => None,
@@ -26,6 +32,11 @@ pub fn rayon_thread_count(current: Option<OsString>) -> Option<String> {
 
 /// Sets `RAYON_NUM_THREADS` as [`rayon_thread_count`] says. Call it before any other thread
 /// exists: it changes the environment.
+///
+/// ```
+/// ssv_infer::threads::pin_rayon_thread_count();
+/// assert!(std::env::var("RAYON_NUM_THREADS").is_ok());
+/// ```
 pub fn pin_rayon_thread_count() {
     if let Some(n) = rayon_thread_count(std::env::var_os("RAYON_NUM_THREADS")) {
         std::env::set_var("RAYON_NUM_THREADS", n);

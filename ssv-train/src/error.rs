@@ -24,7 +24,7 @@ pub enum TrainError {
     Visuals(#[from] VisualsError),
     #[error(transparent)]
     Perceptual(#[from] PerceptualError),
-    #[error("{path}: {source}")]
+    #[error("{path}: cannot read or write")]
     Io {
         path: PathBuf,
         source: std::io::Error,
@@ -37,7 +37,7 @@ pub enum TrainError {
     Infer(#[from] ssv_infer::InferError),
     #[error(transparent)]
     Labels(#[from] LabelsError),
-    #[error("calibration: {0}")]
+    #[error("the calibration cannot be fitted")]
     Fit(#[from] FitError),
 }
 

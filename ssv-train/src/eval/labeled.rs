@@ -40,7 +40,7 @@ pub const COLUMNS: [&str; 4] = ["file", "azimuth_deg", "elevation_deg", "tilt_de
 /// image.
 #[derive(Debug, thiserror::Error)]
 pub enum LabelsError {
-    #[error("{path}: cannot read the labels ({source}); a labeled folder holds `labels.csv` with the header `file,azimuth_deg,elevation_deg,tilt_deg`")]
+    #[error("{path}: cannot read the labels (a labeled folder holds `labels.csv` with the header `file,azimuth_deg,elevation_deg,tilt_deg`)")]
     Read {
         path: PathBuf,
         source: std::io::Error,

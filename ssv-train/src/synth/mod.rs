@@ -465,17 +465,17 @@ pub enum SynthError {
     Options(String),
     #[error("{path}: already holds {what}; give a new or empty folder")]
     OutputInUse { path: PathBuf, what: &'static str },
-    #[error("{path}: {source}")]
+    #[error("{path}: cannot read or write")]
     Io {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("{path}: {source}")]
+    #[error("{path}: cannot encode the image")]
     Image {
         path: PathBuf,
         source: image::ImageError,
     },
-    #[error("thread pool: {0}")]
+    #[error("the thread pool cannot be built")]
     Threads(#[from] rayon::ThreadPoolBuildError),
     #[error("{path}:{line}: {reason}")]
     Labels {

@@ -40,7 +40,7 @@ pub const DATASET_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "webp", "bmp"];
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     /// The dataset folder does not exist or cannot be read.
-    #[error("{path}: cannot read the dataset folder: {source}")]
+    #[error("{path}: cannot read the dataset folder")]
     Folder {
         path: PathBuf,
         source: std::io::Error,

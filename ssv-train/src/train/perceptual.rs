@@ -33,7 +33,7 @@ pub trait Perceptual: Send + Sync {
 pub enum PerceptualError {
     #[error("{path}: {reason}")]
     Weights { path: PathBuf, reason: String },
-    #[error("perceptual network: {0}")]
+    #[error("the perceptual network cannot be built")]
     Candle(#[from] candle_core::Error),
 }
 

@@ -30,15 +30,15 @@ static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 /// Why a picture could not be written. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum VisualsError {
-    #[error("{path}: cannot write: {source}")]
+    #[error("{path}: cannot write")]
     Io {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("{path}: cannot encode the image: {source}")]
+    #[error("{path}: cannot encode the image")]
     Encode { path: PathBuf, source: ImageError },
     /// The images to draw were not a valid `(N, 3, H, W)` tensor.
-    #[error("{path}: cannot read the images: {source}")]
+    #[error("{path}: cannot read the images")]
     Tensor {
         path: PathBuf,
         source: candle_core::Error,

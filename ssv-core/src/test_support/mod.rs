@@ -1,7 +1,12 @@
 //! Test helpers shared by the kernels' and layers' unit tests: finite differences, a
-//! tolerance check, deterministic values, and tensors from and to f64.
+//! tolerance check, deterministic values, a naive convolution, and tensors from and to f64.
 
 use candle_core::{DType, Device, Tensor};
+
+mod lcg;
+
+/// Deterministic values in [-1, 1) (see [`lcg`]).
+pub use lcg::uniform_values as values;
 
 /// Central differences of `f` at `x`, in f64.
 pub fn finite_diff(f: impl Fn(&[f64]) -> f64, x: &[f64], h: f64) -> Vec<f64> {
@@ -31,21 +36,6 @@ pub fn assert_close(got: &[f64], want: &[f64], rtol: f64, what: &str) {
         err <= rtol * scale,
         "{what}: max error {err:e} vs scale {scale:e} (rtol {rtol:e})"
     );
-}
-
-/// Deterministic values in [-1, 1) (a small LCG), so tests need no RNG state.
-pub fn values(n: usize, seed: u64) -> Vec<f64> {
-    let mut s = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    (0..n)
-        .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 11) as f64 / (1u64 << 53) as f64) * 2. - 1.
-        })
-        .collect()
 }
 
 pub fn tensor(v: &[f64], shape: &[usize]) -> Tensor {
