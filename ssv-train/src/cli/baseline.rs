@@ -5,12 +5,10 @@ use candle_core::Device;
 use clap::builder::PossibleValuesParser;
 use clap::Args;
 use ssv_core::config::PRESETS;
-use ssv_train::calibrate::{self};
-use ssv_train::labeled::LabeledFolder;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::{preset, report, warn};
+use super::{preset, report, warn, DrawArgs, JsonArg, LabeledArg};
 
 /// Ridge regression from an untrained V's features, fitted on the calibration's images
 #[derive(Args)]
@@ -24,18 +22,13 @@ pub struct BaselineArgs {
     /// Seed of the fresh V's weights (as `train --seed` draws them)
     #[arg(long, default_value_t = 0, requires = "preset")]
     pub init_seed: u64,
-    /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
-    #[arg(long, value_name = "DIR")]
-    pub labeled: PathBuf,
-    /// Images the regression is fitted on (drawn as `calibrate` draws them)
-    #[arg(long, default_value_t = calibrate::DEFAULT_N)]
-    pub n: usize,
-    /// Seed of that draw
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// One JSON line instead of a table
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub labeled: LabeledArg,
+    // The images the regression is fitted on.
+    #[command(flatten)]
+    pub draw: DrawArgs,
+    #[command(flatten)]
+    pub format: JsonArg,
 }
 
 impl BaselineArgs {
@@ -45,11 +38,10 @@ impl BaselineArgs {
             preset: preset_name,
             init_seed,
             labeled,
-            n,
-            seed,
-            json,
+            draw: DrawArgs { n, seed },
+            format: JsonArg { json },
         } = self;
-        let folder = LabeledFolder::read(&labeled)?;
+        let folder = labeled.read()?;
         let checkpoint = match (&model, &preset_name) {
             (Some(path), _) => ssv_core::Checkpoint::load(path, &Device::Cpu)?,
             (None, Some(name)) => {

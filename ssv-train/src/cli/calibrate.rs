@@ -4,11 +4,10 @@ use anyhow::Result;
 use candle_core::Device;
 use clap::Args;
 use ssv_train::calibrate::{self, CalibrateOptions, Method};
-use ssv_train::labeled::LabeledFolder;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::warn;
+use super::{warn, DrawArgs, LabeledArg};
 
 /// Fit the map from V's angles to a labeled folder's on --n of its images (into --out)
 #[derive(Args)]
@@ -16,15 +15,10 @@ pub struct CalibrateArgs {
     /// The V to calibrate: a run's v-latest.safetensors or one of its checkpoints
     #[arg(long, value_name = "V.safetensors")]
     pub model: PathBuf,
-    /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
-    #[arg(long, value_name = "DIR")]
-    pub labeled: PathBuf,
-    /// Images drawn for the fit
-    #[arg(long, default_value_t = calibrate::DEFAULT_N)]
-    pub n: usize,
-    /// Seed of the draw (the baseline draws the same images for the same --n and --seed)
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub labeled: LabeledArg,
+    #[command(flatten)]
+    pub draw: DrawArgs,
     /// linear (per angle, the paper's protocol) or rotation (one 3D rotation, for full-circle azimuth)
     #[arg(long, default_value_t, value_parser = method_parser())]
     pub method: Method,
@@ -38,12 +32,11 @@ impl CalibrateArgs {
         let Self {
             model,
             labeled,
-            n,
-            seed,
+            draw: DrawArgs { n, seed },
             method,
             out,
         } = self;
-        let folder = LabeledFolder::read(&labeled)?;
+        let folder = labeled.read()?;
         let mut checkpoint = ssv_core::Checkpoint::load(&model, &Device::Cpu)?;
         let options = CalibrateOptions { n, seed, method };
         let summary = calibrate::calibrate(&mut checkpoint, &folder, &options)?;

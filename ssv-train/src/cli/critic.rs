@@ -1,11 +1,11 @@
 //! `ssv-train critic`.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::DeviceArg;
+use super::{at_least_two, DeviceArg, JsonArg};
 
 /// Whether V's critic has learned its training images by heart (ADA's heuristics r_v and
 /// r_t): its scores on training images, held-out real images and S's images
@@ -21,14 +21,13 @@ pub struct CriticArgs {
     #[arg(long)]
     pub held_out: PathBuf,
     /// Images of each source (fewer when a folder holds fewer)
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = at_least_two)]
     pub n: usize,
     /// Chooses the images, and S's viewpoints and styles
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// One JSON line instead of text
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub format: JsonArg,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -41,12 +40,9 @@ impl CriticArgs {
             held_out,
             n,
             seed,
-            json,
+            format: JsonArg { json },
             device,
         } = self;
-        if n < 2 {
-            bail!("--n must be at least 2");
-        }
         let device = device.open()?;
         let report = ssv_train::critic::critic_report(&model, &train, &held_out, n, seed, &device)?;
         if json {

@@ -3,11 +3,10 @@
 use anyhow::Result;
 use clap::Args;
 use ssv_train::calibrate::{self};
-use ssv_train::labeled::LabeledFolder;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::{report, warn};
+use super::{report, warn, JsonArg, LabeledArg};
 
 /// Score a calibrated V on the labeled images its calibration was not fitted on
 #[derive(Args)]
@@ -15,12 +14,10 @@ pub struct EvalArgs {
     /// A calibrated V (what `ssv-train calibrate --out` wrote)
     #[arg(long, value_name = "V.safetensors")]
     pub model: PathBuf,
-    /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
-    #[arg(long, value_name = "DIR")]
-    pub labeled: PathBuf,
-    /// One JSON line instead of a table
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub labeled: LabeledArg,
+    #[command(flatten)]
+    pub format: JsonArg,
 }
 
 impl EvalArgs {
@@ -28,9 +25,9 @@ impl EvalArgs {
         let Self {
             model,
             labeled,
-            json,
+            format: JsonArg { json },
         } = self;
-        let folder = LabeledFolder::read(&labeled)?;
+        let folder = labeled.read()?;
         let predictor = ssv_infer::Predictor::load(&model)?;
         let outcome = ssv_train::eval::evaluate(&predictor, &folder, calibrate::BATCH_SIZE)?;
         warn(&outcome.warnings, &outcome.skipped);

@@ -5,7 +5,7 @@ use clap::Args;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::DeviceArg;
+use super::{at_least_two, DeviceArg, JsonArg};
 
 /// Kernel inception distance (KID) between the images a run's moving-average S draws (or a
 /// second folder) and a real folder: realism and coverage in one number (0: alike)
@@ -25,7 +25,7 @@ pub struct KidArgs {
     #[arg(long)]
     pub real: PathBuf,
     /// Images of each side (fewer when a folder holds fewer)
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, value_parser = at_least_two)]
     pub n: usize,
     /// Resolution the images are compared at with --against (with --model: S's own)
     #[arg(long, default_value_t = 32)]
@@ -39,9 +39,8 @@ pub struct KidArgs {
     /// Seeds S's viewpoints and styles, and the choice of images and subsets
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// One JSON line instead of text
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub format: JsonArg,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -57,13 +56,10 @@ impl KidArgs {
             subsets,
             subset_size,
             seed,
-            json,
+            format: JsonArg { json },
             device,
         } = self;
         use ssv_train::kid;
-        if n < 2 {
-            bail!("--n must be at least 2");
-        }
         let device = device.open()?;
         let features = kid::KidFeatures::new(&device)?;
         let (other, resolution) = match (&model, &against) {

@@ -8,8 +8,9 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use ssv_core::config::PRESETS;
 use ssv_core::ModelConfig;
-use ssv_train::labeled::Skipped;
+use ssv_train::labeled::{LabeledFolder, Skipped};
 use std::io::IsTerminal;
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 pub mod baseline;
@@ -68,6 +69,49 @@ pub struct NetArgs {
 impl NetArgs {
     pub fn model(&self) -> Result<ModelConfig> {
         preset(&self.preset)
+    }
+}
+
+/// A folder of labeled images (`calibrate`, `baseline`, `eval`).
+#[derive(Args)]
+pub struct LabeledArg {
+    /// Folder with labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) beside the images
+    #[arg(long = "labeled", value_name = "DIR")]
+    pub dir: PathBuf,
+}
+
+impl LabeledArg {
+    pub fn read(&self) -> Result<LabeledFolder> {
+        Ok(LabeledFolder::read(&self.dir)?)
+    }
+}
+
+/// Which labeled images a fit uses: `calibrate` and `baseline` draw the same ones for the same
+/// values, so that the baseline is scored on the images the calibration left out.
+#[derive(Args)]
+pub struct DrawArgs {
+    /// Images drawn for the fit
+    #[arg(long, default_value_t = ssv_train::calibrate::DEFAULT_N)]
+    pub n: usize,
+    /// Seed of the draw (`calibrate` and `baseline` draw the same images for the same --n and --seed)
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// The report's format (`baseline`, `eval`, `critic`, `kid`).
+#[derive(Args)]
+pub struct JsonArg {
+    /// One JSON line instead of the text report
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A sample size with a spread to measure: at least 2 (`critic --n`, `kid --n`).
+pub fn at_least_two(value: &str) -> std::result::Result<usize, String> {
+    match value.parse::<usize>() {
+        Ok(n) if n >= 2 => Ok(n),
+        Ok(n) => Err(format!("{n} is below 2")),
+        Err(e) => Err(e.to_string()),
     }
 }
 
@@ -131,5 +175,17 @@ impl BudgetArgs {
             anyhow::bail!("give --steps N or --minutes M");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::at_least_two;
+
+    #[test]
+    fn a_sample_size_below_two_is_refused_by_name() {
+        assert_eq!(at_least_two("2"), Ok(2));
+        assert_eq!(at_least_two("1"), Err("1 is below 2".into()));
+        assert!(at_least_two("two").is_err());
     }
 }
