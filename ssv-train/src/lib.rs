@@ -11,7 +11,7 @@
 //! With a few labeled images (paper Sec. 5; docs/method.md, "Evaluation"): [`labeled`] reads a
 //! labeled folder, [`calibrate`] fits the map from V's frame to the labels' and stores it in the
 //! checkpoint, [`eval::evaluate`] scores calibrated predictions with the paper's [`metrics`], and
-//! [`baseline`] is the frozen-feature regressor of the Table 1 comparison. [`refinable`] writes
+//! [`baseline`] is the frozen-feature regressor (after the paper's VGG-View baseline). [`refinable`] writes
 //! a trained model that `train --init` refines on a new collection.
 
 pub mod error;

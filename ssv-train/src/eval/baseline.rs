@@ -1,5 +1,5 @@
-//! The frozen-feature baseline of the paper's Table 1 comparison: a linear regressor from the
-//! backbone features of an *untrained* V ([`ssv_core::ViewpointNet::features`], the
+//! The frozen-feature baseline, after the paper's VGG-View (Sec. 5.2, Tables 3 and 4): a
+//! linear regressor from the backbone features of an *untrained* V ([`ssv_core::ViewpointNet::features`], the
 //! `final_channels` vector before the heads) to the labeled angles, fitted on the same images
 //! the calibration uses ([`LabeledFolder::choose`] with the same `n` and seed) and scored on the
 //! rest with the metrics of `ssv-train eval`.

@@ -1,6 +1,6 @@
 //! Image-folder dataset with prefetching loader.
 //!
-//! SSV trains from an unlabeled folder of images of one category (paper Section 4;
+//! SSV trains from an unlabeled folder of images of one category (paper Sec. 3;
 //! docs/method.md, "Losses"); each training step needs a batch of them at the networks'
 //! resolution and the same batch mirrored (the flip-consistency and symmetry terms compare the
 //! two).

@@ -1,4 +1,4 @@
-//! The frozen feature extractor `Phi` of the image-consistency loss `L_imc` (paper Sec. 3.2:
+//! The frozen feature extractor `Phi` of the image-consistency loss `L_imc` (paper Sec. 3.1:
 //! VGG16 conv5 features; the released code: AlexNet's first two conv layers at 224 px).
 //!
 //! [`RandomConv`] is the default: a fixed, seeded random convolutional network that needs no

@@ -332,7 +332,9 @@ impl Trainer {
     }
 
     /// One iteration: a V step on `real` (B, 3, R, R) and its mirror image `mirrored`, then
-    /// an S step. A non-finite loss stops before any weight changes.
+    /// an S step. A non-finite loss term is an error raised before the update of the network it
+    /// trains: after one of V's terms nothing has changed; after one of S's, this iteration's V
+    /// update is already made (a run then stops and keeps its last checkpoint, from before).
     pub fn step(&mut self, real: &Tensor, mirrored: &Tensor) -> Result<StepLosses> {
         let step = self.step;
         let (loss_v, mut terms) = self.v_step(real, mirrored)?;
