@@ -18,7 +18,7 @@ pub mod vpnet;
 
 pub use config::{ModelConfig, SConfig, VConfig};
 pub use synthesis::SynthesisNet;
-pub use vpnet::{VOutput, ViewpointNet};
+pub use vpnet::{FoldedAngleHead, InferenceLayers, VOutput, ViewpointNet};
 pub mod calibration;
 pub mod checkpoint;
 pub mod shapes;

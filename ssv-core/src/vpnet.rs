@@ -25,6 +25,7 @@ use candle_nn::VarBuilder;
 use crate::config::VConfig;
 use crate::kernels::fused;
 use crate::layers::conv2d::FoldedConv2d;
+use crate::layers::linear::FoldedLinear;
 use crate::layers::{bilinear, leaky_relu, norm, ConvBeforeNorm, EqualConv2d, EqualLinear};
 use crate::viewpoint::{AngleHead, ViewpointHeads};
 
@@ -135,6 +136,43 @@ impl FoldedBackbone {
     }
 }
 
+/// V's inference graph layer by layer, every equalized-lr scale folded into its weights: what
+/// [`ViewpointNet::predict`] computes, for runtimes other than this crate (an ONNX export).
+///
+/// In order, on images (B, 3, R, R) in [-1, 1]:
+/// 1. with `pool_before_stem`, a x0.5 bilinear downsample (2x2 average pooling);
+/// 2. `stem`, a 1x1 conv with bias and no activation;
+/// 3. per block: `conv1` -> instance norm -> leaky ReLU, `conv2` -> instance norm -> leaky
+///    ReLU, then a x0.5 downsample (the convs' biases cancel in the norms, so they are left out);
+/// 4. a constant channel `sqrt(STDDEV_EPS)` appended (the minibatch stddev of a batch of one,
+///    [`crate::layers::norm::STDDEV_EPS`]), `final_conv1` (3x3) -> instance norm -> leaky ReLU,
+///    `final_conv2` (4x4, valid, with bias) -> leaky ReLU, flattened to the features;
+/// 5. on the features: `score`, `style`, and per angle `fc` -> ReLU -> `log_ccss` ->
+///    log-softmax, and `sign` (the sign-class logits) from the same hidden layer.
+///
+/// Instance norms have no affine and eps [`crate::layers::norm::EPS`]; leaky ReLUs have slope
+/// [`crate::kernels::composed::LEAKY_SLOPE`].
+#[derive(Debug, Clone)]
+pub struct InferenceLayers {
+    pub pool_before_stem: bool,
+    pub stem: FoldedConv2d,
+    pub blocks: Vec<[FoldedConv2d; 2]>,
+    pub final_conv1: FoldedConv2d,
+    pub final_conv2: FoldedConv2d,
+    pub score: FoldedLinear,
+    pub style: FoldedLinear,
+    /// Azimuth, elevation, tilt.
+    pub angles: [FoldedAngleHead; 3],
+}
+
+/// One angle's head of [`InferenceLayers`].
+#[derive(Debug, Clone)]
+pub struct FoldedAngleHead {
+    pub fc: FoldedLinear,
+    pub log_ccss: FoldedLinear,
+    pub sign: FoldedLinear,
+}
+
 /// One angle's head: fc -> ReLU -> {magnitude logits -> log-softmax, sign logits}.
 #[derive(Debug, Clone)]
 struct AngleNet {
@@ -242,6 +280,32 @@ impl ViewpointNet {
 
     pub fn config(&self) -> &VConfig {
         &self.config
+    }
+
+    /// The inference graph's layers with their folded weights (see [`InferenceLayers`]).
+    pub fn inference_layers(&self) -> Result<InferenceLayers> {
+        let backbone = self.folded_backbone()?;
+        let head = |h: &AngleNet| -> Result<FoldedAngleHead> {
+            Ok(FoldedAngleHead {
+                fc: h.fc.folded()?,
+                log_ccss: h.log_ccss.folded()?,
+                sign: h.sign.folded()?,
+            })
+        };
+        Ok(InferenceLayers {
+            pool_before_stem: backbone.pool_before_stem,
+            stem: backbone.stem,
+            blocks: backbone.blocks,
+            final_conv1: backbone.final_conv1,
+            final_conv2: backbone.final_conv2,
+            score: self.score.folded()?,
+            style: self.style.folded()?,
+            angles: [
+                head(&self.azimuth)?,
+                head(&self.elevation)?,
+                head(&self.tilt)?,
+            ],
+        })
     }
 
     /// The training graph: images (B, 3, R, R) in [-1, 1].

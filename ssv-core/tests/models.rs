@@ -545,3 +545,78 @@ fn released_state_dict_loads_as_official_and_matches_the_ssv_file() {
         "{msg}"
     );
 }
+
+/// `inference_layers` describes `predict` exactly: the layers run with candle's own ops
+/// (its conv2d, average pooling and composed norms, not this crate's kernels), as an exporter
+/// would lay them out, give V's outputs. For the plain and the released (skipped block) layouts.
+#[test]
+fn inference_layers_rebuilt_with_candle_ops_equal_predict() {
+    use ssv_core::layers::norm::{EPS, STDDEV_EPS};
+    let instance_norm = |x: &Tensor| {
+        let mean = x.mean_keepdim(D::Minus1).unwrap().mean_keepdim(2).unwrap();
+        let centred = x.broadcast_sub(&mean).unwrap();
+        let var = centred.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+        let var = var.mean_keepdim(2).unwrap();
+        centred
+            .broadcast_div(&(var + EPS).unwrap().sqrt().unwrap())
+            .unwrap()
+    };
+    let leaky = |x: &Tensor| x.maximum(&(x * 0.2).unwrap()).unwrap();
+    let conv = |x: &Tensor, c: &ssv_core::layers::FoldedConv2d, bias: bool| {
+        let y = x.conv2d(c.weight(), c.padding(), 1, 1, 1).unwrap();
+        match bias {
+            true => y
+                .broadcast_add(&c.bias().reshape((1, (), 1, 1)).unwrap())
+                .unwrap(),
+            false => y,
+        }
+    };
+    let linear = |x: &Tensor, l: &ssv_core::layers::linear::FoldedLinear| {
+        x.matmul(&l.weight().t().unwrap())
+            .unwrap()
+            .broadcast_add(l.bias())
+            .unwrap()
+    };
+    for skip in [false, true] {
+        let mut cfg = ModelConfig::tiny();
+        cfg.v.skip_first_block = skip;
+        let net = random_checkpoint(&cfg, false).viewpoint_net().unwrap();
+        let layers = net.inference_layers().unwrap();
+        assert_eq!(layers.pool_before_stem, skip);
+        let x = images(3, cfg.v.resolution, 11);
+        let mut xs = match layers.pool_before_stem {
+            true => x.avg_pool2d(2).unwrap(),
+            false => x.clone(),
+        };
+        xs = conv(&xs, &layers.stem, true);
+        for [c1, c2] in &layers.blocks {
+            let ys = leaky(&instance_norm(&conv(&xs, c1, false)));
+            xs = leaky(&instance_norm(&conv(&ys, c2, false)))
+                .avg_pool2d(2)
+                .unwrap();
+        }
+        let (b, _, h, w) = xs.dims4().unwrap();
+        let stddev = Tensor::full(STDDEV_EPS.sqrt() as f32, (b, 1, h, w), &Device::Cpu).unwrap();
+        xs = Tensor::cat(&[&xs, &stddev], 1).unwrap();
+        xs = leaky(&instance_norm(&conv(&xs, &layers.final_conv1, false)));
+        let features = leaky(&conv(&xs, &layers.final_conv2, true))
+            .flatten_from(1)
+            .unwrap();
+        let want = net.predict(&x).unwrap();
+        assert!(max_abs_diff(&linear(&features, &layers.style), &want.style) < 1e-4);
+        let score = linear(&features, &layers.score).squeeze(1).unwrap();
+        assert!(max_abs_diff(&score, &want.score) < 1e-4);
+        let heads = [&want.heads.azimuth, &want.heads.elevation, &want.heads.tilt];
+        for (head, want) in layers.angles.iter().zip(heads) {
+            let hidden = linear(&features, &head.fc).relu().unwrap();
+            let log_ccss =
+                candle_nn::ops::log_softmax(&linear(&hidden, &head.log_ccss), D::Minus1).unwrap();
+            assert!(
+                max_abs_diff(&log_ccss, &want.log_ccss) < 1e-4,
+                "skip {skip}"
+            );
+            let sign = linear(&hidden, &head.sign);
+            assert!(max_abs_diff(&sign, &want.sign_logits) < 1e-4, "skip {skip}");
+        }
+    }
+}

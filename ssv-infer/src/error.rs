@@ -79,6 +79,12 @@ pub enum InferError {
     /// An in-memory image, buffer or tensor that V cannot take: the wrong size or shape.
     #[error("invalid input: {0}")]
     Input(String),
+    /// A file could not be written (an exported model).
+    #[error("{path}: cannot write")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// V failed on an in-memory image or batch.
     #[error("prediction failed: {0}")]
     Inference(candle_core::Error),

@@ -33,6 +33,8 @@
 #[doc(hidden)]
 pub mod cli;
 pub mod error;
+#[cfg(feature = "onnx")]
+pub mod export;
 pub mod inputs;
 pub mod pipeline;
 pub mod predictor;

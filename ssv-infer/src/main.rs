@@ -22,7 +22,7 @@ use ssv_core::{Checkpoint, ModelConfig};
 use ssv_infer::cli::info::ModelInfo;
 use ssv_infer::cli::output::{Format, RecordWriter};
 use ssv_infer::cli::{bench, overlay};
-use ssv_infer::{inputs, pipeline, Predictor};
+use ssv_infer::{export, inputs, pipeline, Predictor};
 
 // See `ssv_infer::cli::allocator` for why and what it measured.
 #[cfg(feature = "mimalloc")]
@@ -54,6 +54,36 @@ enum Command {
     Info(InfoArgs),
     /// Time V with random weights on random images (preprocessing excluded)
     Bench(BenchArgs),
+    /// Write V's inference graph, calibration included, as an ONNX model
+    Export(ExportArgs),
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// The checkpoint to export (ssv-rs safetensors, or the released VPNet weights)
+    #[arg(long, short, value_name = "M.safetensors")]
+    model: PathBuf,
+    /// The ONNX file to write
+    #[arg(long, short, value_name = "M.onnx")]
+    out: PathBuf,
+    /// ONNX opset of the graph
+    #[arg(long, default_value_t = 17, value_parser = clap::value_parser!(i64).range(export::MIN_OPSET..=export::MAX_OPSET))]
+    opset: i64,
+    /// The input's batch axis: `dynamic` (any size) or a fixed number of images
+    #[arg(long, default_value = "dynamic", value_parser = parse_batch)]
+    batch: export::Batch,
+}
+
+fn parse_batch(value: &str) -> Result<export::Batch, String> {
+    match value {
+        "dynamic" => Ok(export::Batch::Dynamic),
+        n => match n.parse::<usize>() {
+            Ok(n) if n > 0 => Ok(export::Batch::Fixed(n)),
+            _ => Err(format!(
+                "expected `dynamic` or a positive number, got `{n}`"
+            )),
+        },
+    }
 }
 
 #[derive(Args)]
@@ -129,6 +159,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => predict(args),
         Command::Info(args) => info(args),
         Command::Bench(args) => run_bench(args),
+        Command::Export(args) => run_export(args),
     };
     result.unwrap_or_else(|e| {
         eprintln!("error: {}", ssv_infer::error::error_chain(e.as_ref()));
@@ -240,6 +271,24 @@ fn info(args: InfoArgs) -> anyhow::Result<ExitCode> {
         true => writeln!(out, "{}", serde_json::to_string(&info)?)?,
         false => writeln!(out, "{info}")?,
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_export(args: ExportArgs) -> anyhow::Result<ExitCode> {
+    let options = export::ExportOptions {
+        opset: args.opset,
+        batch: args.batch,
+    };
+    export::export_onnx_file(&args.model, &args.out, &options)?;
+    eprintln!(
+        "wrote {} (opset {}, batch {})",
+        args.out.display(),
+        args.opset,
+        match args.batch {
+            export::Batch::Dynamic => "dynamic".to_string(),
+            export::Batch::Fixed(n) => n.to_string(),
+        }
+    );
     Ok(ExitCode::SUCCESS)
 }
 

@@ -1,1 +1,1 @@
-//! End-to-end tests live in `tests/`; this crate has no library code.
+//! Workspace-level tests that run no binary live in `tests/`; this crate has no library code.

@@ -70,21 +70,15 @@ fn run_python(name: &str, args: &[&dyn AsRef<OsStr>]) {
 
 /// Deterministic pseudo-random values, uniform with unit variance (like the N(0, 1) weights).
 fn uniform(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    let data: Vec<f32> = (0..n)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let unit = (state >> 40) as f32 / (1u64 << 24) as f32;
-            (unit * 2.0 - 1.0) * 3f32.sqrt()
-        })
+    let data: Vec<f32> = lcg::uniform_values(shape.iter().product(), seed)
+        .into_iter()
+        .map(|v| (v * 3f64.sqrt()) as f32)
         .collect();
     Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
 }
+
+#[path = "../../ssv-core/src/test_support/lcg.rs"]
+mod lcg;
 
 /// Random values for every tensor of V and of the S parts named (biases too, so that a
 /// reference that dropped a bias would disagree).

@@ -7,12 +7,15 @@ use candle_core::{bail, Result, Tensor, D};
 /// The instance norm's epsilon, inside the root (PyTorch's InstanceNorm default).
 pub const EPS: f64 = 1e-5;
 
-/// Leaky ReLU with slope 0.2 (supplementary Tables 4-5), as `max(x, 0.2 x)`.
+/// The negative slope of both networks' leaky ReLUs (supplementary Tables 4-5).
+pub const LEAKY_SLOPE: f64 = 0.2;
+
+/// Leaky ReLU with slope [`LEAKY_SLOPE`], as `max(x, 0.2 x)`.
 ///
 /// Two tensor ops instead of candle-nn's five, which halves the activation memory kept for
 /// backward and stays correct under double backward.
 pub fn leaky_relu(xs: &Tensor) -> Result<Tensor> {
-    xs.maximum(&(xs * 0.2)?)
+    xs.maximum(&(xs * LEAKY_SLOPE)?)
 }
 
 /// `xs` as (B, C, N) with N the flattened spatial axes, after checking there are some.

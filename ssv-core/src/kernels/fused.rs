@@ -19,7 +19,7 @@ use std::mem::MaybeUninit;
 use super::composed::{instance_norm, leaky_relu, EPS};
 use super::flag::with_flag_set;
 
-const SLOPE: f64 = 0.2;
+use super::composed::LEAKY_SLOPE as SLOPE;
 
 thread_local! {
     static DIFFERENTIABLE: Cell<bool> = const { Cell::new(false) };

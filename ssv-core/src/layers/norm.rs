@@ -18,6 +18,10 @@ pub fn pixel_norm(zs: &Tensor) -> Result<Tensor> {
     zs.broadcast_mul(&inv_rms)
 }
 
+/// Added to the variance inside the minibatch stddev's root; with `per_sample` the channel is
+/// `sqrt(STDDEV_EPS)` everywhere.
+pub const STDDEV_EPS: f64 = 1e-8;
+
 /// Appends the minibatch-stddev channel to (B, C, H, W): the mean over (C, H, W) of the
 /// per-position standard deviation across the batch (biased, + 1e-8 inside the root).
 /// `per_sample` computes it as for a batch of one, so outputs do not depend on batch mates.
@@ -28,10 +32,10 @@ pub fn minibatch_stddev(xs: &Tensor, per_sample: bool) -> Result<Tensor> {
     }
     let std = if per_sample {
         // A batch of one has zero variance.
-        Tensor::ones((b, 1, h, w), xs.dtype(), xs.device())?.affine(1e-8f64.sqrt(), 0.0)?
+        Tensor::ones((b, 1, h, w), xs.dtype(), xs.device())?.affine(STDDEV_EPS.sqrt(), 0.0)?
     } else {
         let centered = xs.broadcast_sub(&xs.mean_keepdim(0)?)?;
-        let std = (centered.sqr()?.mean_keepdim(0)? + 1e-8)?
+        let std = (centered.sqr()?.mean_keepdim(0)? + STDDEV_EPS)?
             .sqrt()?
             .mean_all()?;
         // `cat` is fast only on contiguous pieces; this one is small.

@@ -1,8 +1,8 @@
 //! End-to-end tests of `ssv-train calibrate`, `eval` and `baseline` on a generated labeled
 //! folder (noise images with made-up labels) and a V trained for two steps at the tiny preset:
-//! the calibration lands in the checkpoint (`ssv-infer info`), `ssv-infer predict` reports it
-//! applied to the raw angles, evaluation leaves the calibration images out, the JSON has its
-//! documented shape, and bad labeled folders get clear errors.
+//! the calibration lands in the checkpoint (as the ssv-infer library loads it), the library's
+//! predictions are it applied to the raw angles, evaluation leaves the calibration images out,
+//! the JSON has its documented shape, and bad labeled folders get clear errors.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -10,19 +10,19 @@ use std::process::{Command, Output};
 
 use image::{Rgb, RgbImage};
 use serde_json::Value;
-use ssv_core::{Calibration, Viewpoint};
-
-mod common;
+use ssv_core::Calibration;
+use ssv_infer::{inputs, pipeline, Predictor};
 
 const TOTAL: usize = 40;
 const N_CAL: usize = 12;
 
-fn run(binary: &str, args: &[&str]) -> Output {
-    Command::new(common::binary(binary))
+/// Runs `ssv-train`.
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ssv-train"))
         .args(args)
         .env("RUST_BACKTRACE", "0")
         .output()
-        .unwrap_or_else(|e| panic!("{binary} runs: {e}"))
+        .unwrap_or_else(|e| panic!("ssv-train runs: {e}"))
 }
 
 fn stderr(out: &Output) -> String {
@@ -79,26 +79,23 @@ fn labeled_folder(dir: &Path) {
 /// A V trained for two steps on the folder's images.
 fn trained_v(tmp: &Path, images: &Path) -> PathBuf {
     let out = tmp.join("run");
-    ok(run(
-        "ssv-train",
-        &[
-            "train",
-            "--data",
-            s(images),
-            "--preset",
-            "tiny",
-            "--out",
-            s(&out),
-            "--steps",
-            "2",
-            "--batch-size",
-            "4",
-            "--seed",
-            "1",
-            "--visuals-every",
-            "100",
-        ],
-    ));
+    ok(run(&[
+        "train",
+        "--data",
+        s(images),
+        "--preset",
+        "tiny",
+        "--out",
+        s(&out),
+        "--steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--seed",
+        "1",
+        "--visuals-every",
+        "100",
+    ]));
     out.join("v-latest.safetensors")
 }
 
@@ -113,21 +110,18 @@ fn calibrate(model: &Path, labeled: &Path, out: &Path, extra: &[&str]) -> Output
         s(out),
     ];
     args.extend_from_slice(extra);
-    run("ssv-train", &args)
+    run(&args)
 }
 
 fn eval_json(model: &Path, labeled: &Path) -> (Value, String) {
-    let out = ok(run(
-        "ssv-train",
-        &[
-            "eval",
-            "--model",
-            s(model),
-            "--labeled",
-            s(labeled),
-            "--json",
-        ],
-    ));
+    let out = ok(run(&[
+        "eval",
+        "--model",
+        s(model),
+        "--labeled",
+        s(labeled),
+        "--json",
+    ]));
     let text = stdout(&out);
     assert_eq!(text.lines().count(), 1, "exactly one JSON line: {text}");
     (serde_json::from_str(text.trim()).unwrap(), stderr(&out))
@@ -165,42 +159,45 @@ fn assert_report_shape(v: &Value) {
     assert!(v["n"].as_u64().is_some());
 }
 
+/// The calibration in `model`, as the ssv-infer library loads it.
 fn calibration_of(model: &Path) -> Calibration {
-    let out = ok(run("ssv-infer", &["info", "--json", s(model)]));
-    let info: Value = serde_json::from_str(stdout(&out).trim()).unwrap();
-    serde_json::from_value(info["calibration"].clone())
-        .unwrap_or_else(|e| panic!("no calibration in `ssv-infer info`: {e}: {info}"))
+    Predictor::load(model)
+        .unwrap_or_else(|e| panic!("ssv-infer loads {model:?}: {e}"))
+        .calibration()
+        .cloned()
+        .unwrap_or_else(|| panic!("no calibration in {model:?} for ssv-infer"))
 }
 
-/// `ssv-infer predict` on the images: every top-level angle is the calibration applied to raw.
+/// The ssv-infer library's predictions on the images (all of the folder's, as `ssv-infer
+/// predict` finds them): every calibrated angle is the calibration applied to raw.
 fn assert_predict_applies(model: &Path, images: &Path, calibration: &Calibration) {
-    let out = ok(run(
-        "ssv-infer",
-        &["predict", "--model", s(model), s(images)],
-    ));
-    let lines: Vec<Value> = stdout(&out)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
+    let predictor = Predictor::load(model).unwrap();
+    assert_eq!(predictor.calibration(), Some(calibration));
+    let (inputs, unreadable) = inputs::collect(&[images.to_path_buf()], false);
+    assert!(unreadable.is_empty(), "{unreadable:?}");
+    let predictions: Vec<_> = pipeline::predict_files(&predictor, &inputs, 16, false)
+        .flatten()
+        .zip(&inputs)
+        .map(|(outcome, input)| {
+            outcome
+                .unwrap_or_else(|e| panic!("{}: {e}", input.path.display()))
+                .prediction
+        })
         .collect();
-    assert_eq!(lines.len(), TOTAL);
-    let deg = |v: &Value, key: &str| v[key].as_f64().unwrap();
-    for line in &lines {
-        let raw = &line["raw"];
-        let raw = Viewpoint::from_deg(
-            deg(raw, "azimuth_deg"),
-            deg(raw, "elevation_deg"),
-            deg(raw, "tilt_deg"),
+    assert_eq!(predictions.len(), TOTAL);
+    for (p, input) in predictions.iter().zip(&inputs) {
+        assert!(
+            p.calibrated.is_some(),
+            "{}: not calibrated",
+            input.path.display()
         );
-        let want = calibration.apply(&raw).to_deg();
-        let got = [
-            deg(line, "azimuth_deg"),
-            deg(line, "elevation_deg"),
-            deg(line, "tilt_deg"),
-        ];
+        let want = calibration.apply(&p.raw).to_deg();
+        let got = p.viewpoint().to_deg();
         for (g, w) in got.iter().zip(want) {
             assert!(
                 (g - w).abs() < 1e-9,
-                "{line}: calibrated {got:?}, want {want:?}"
+                "{}: calibrated {got:?}, want {want:?}",
+                input.path.display()
             );
         }
     }
@@ -259,7 +256,7 @@ fn calibrate_eval_predict_and_baseline() {
     ));
     assert_ne!(calibration_of(&other).images, linear.images);
 
-    // ssv-infer reports the calibration applied to V's raw angles.
+    // ssv-infer applies the calibration to V's raw angles.
     assert_predict_applies(&cal, &images, &linear);
 
     // Eval leaves the calibration images out.
@@ -272,10 +269,13 @@ fn calibrate_eval_predict_and_baseline() {
         "{eval_stderr}"
     );
     // The table form names every metric.
-    let table = stdout(&ok(run(
-        "ssv-train",
-        &["eval", "--model", s(&cal), "--labeled", s(&labeled)],
-    )));
+    let table = stdout(&ok(run(&[
+        "eval",
+        "--model",
+        s(&cal),
+        "--labeled",
+        s(&labeled),
+    ])));
     for word in ["MAE azimuth", "MAE mean", "median geodesic", "Acc@pi/6"] {
         assert!(table.contains(word), "{table}");
     }
@@ -307,7 +307,7 @@ fn calibrate_eval_predict_and_baseline() {
         let mut args = vec!["baseline", "--labeled", s(&labeled), "--n", &n_cal];
         args.extend(["--seed", "3", "--json"]);
         args.extend(source);
-        let out = ok(run("ssv-train", &args));
+        let out = ok(run(&args));
         let text = stdout(&out);
         assert_eq!(text.lines().count(), 1, "{text}");
         let report: Value = serde_json::from_str(text.trim()).unwrap();
@@ -337,7 +337,7 @@ fn bad_labeled_folders_get_clear_errors() {
     // Any V will do: these fail before it is used (a fresh one keeps the test fast).
     let model = tmp.path().join("missing-model.safetensors");
     let fails = |args: &[&str], wants: &[&str]| {
-        let out = run("ssv-train", args);
+        let out = run(args);
         assert!(!out.status.success(), "{args:?} succeeded");
         let err = stderr(&out);
         assert!(!err.contains("panicked"), "{err}");

@@ -1,7 +1,8 @@
-//! The whole toolkit on a small synthetic collection, through the binaries: `synth` renders
-//! labeled heads, `train` runs SSV on them, `supervise` trains V on the labels, `calibrate` fits
-//! the linear map on 100 of them, `eval` scores the rest and `ssv-infer predict` reports the
-//! calibrated angles. A calibrated V must beat predicting the mean angle.
+//! The whole toolkit on a small synthetic collection, through the `ssv-train` binary: `synth`
+//! renders labeled heads, `train` runs SSV on them, `supervise` trains V on the labels,
+//! `calibrate` fits the linear map on 100 of them, `eval` scores the rest, and the ssv-infer
+//! library loads the calibrated V and reports calibrated angles. A calibrated V must beat
+//! predicting the mean angle.
 //!
 //! The calibration-beats-the-mean check uses the supervised V: at the tiny preset and a few
 //! hundred steps, SSV's own V is still at the mean predictor's error (docs/performance.md),
@@ -11,18 +12,19 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use serde_json::Value;
+use ssv_infer::preprocess::load_image;
+use ssv_infer::Predictor;
 
-mod common;
-
-fn run(binary: &str, args: &[&str]) -> Output {
-    let out = Command::new(common::binary(binary))
+/// Runs `ssv-train`, which must succeed.
+fn run(args: &[&str]) -> Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_ssv-train"))
         .args(args)
         .env("RUST_BACKTRACE", "0")
         .output()
-        .unwrap_or_else(|e| panic!("{binary} runs: {e}"));
+        .unwrap_or_else(|e| panic!("ssv-train runs: {e}"));
     assert!(
         out.status.success(),
-        "{binary} {args:?}: exit {:?}\nstdout: {}\nstderr: {}",
+        "ssv-train {args:?}: exit {:?}\nstdout: {}\nstderr: {}",
         out.status.code(),
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
@@ -36,38 +38,30 @@ fn s(p: &Path) -> &str {
 
 /// `calibrate` on 100 images, then `eval --json`.
 fn calibrate_and_eval(model: &Path, labeled: &Path, out: &Path) -> Value {
-    run(
-        "ssv-train",
-        &[
-            "calibrate",
-            "--model",
-            s(model),
-            "--labeled",
-            s(labeled),
-            "--n",
-            "100",
-            "--out",
-            s(out),
-        ],
-    );
-    let eval = run(
-        "ssv-train",
-        &["eval", "--model", s(out), "--labeled", s(labeled), "--json"],
-    );
+    run(&[
+        "calibrate",
+        "--model",
+        s(model),
+        "--labeled",
+        s(labeled),
+        "--n",
+        "100",
+        "--out",
+        s(out),
+    ]);
+    let eval = run(&["eval", "--model", s(out), "--labeled", s(labeled), "--json"]);
     serde_json::from_slice(&eval.stdout).unwrap()
 }
 
 /// Mean absolute error, per angle, of always answering the calibration images' mean angle,
 /// over the images `eval` scores (those not used for the calibration).
 fn mean_predictor_mae(labeled: &Path, calibrated: &Path) -> [f64; 3] {
-    let info = run("ssv-infer", &["info", "--json", s(calibrated)]);
-    let info: Value = serde_json::from_slice(&info.stdout).unwrap();
-    let used: Vec<String> = info["calibration"]["images"]
-        .as_array()
-        .expect("the calibration lists its images")
-        .iter()
-        .map(|v| v.as_str().unwrap().to_string())
-        .collect();
+    let used = Predictor::load(calibrated)
+        .unwrap_or_else(|e| panic!("ssv-infer loads {calibrated:?}: {e}"))
+        .calibration()
+        .expect("the checkpoint has a calibration")
+        .images
+        .clone();
     let text = std::fs::read_to_string(labeled.join("labels.csv")).unwrap();
     let rows: Vec<(String, [f64; 3])> = text
         .lines()
@@ -90,41 +84,35 @@ fn mean_predictor_mae(labeled: &Path, calibrated: &Path) -> [f64; 3] {
 fn synth_train_calibrate_eval_predict() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("heads");
-    run(
-        "ssv-train",
-        &[
-            "synth",
-            "--category",
-            "head",
-            "--n",
-            "400",
-            "--size",
-            "32",
-            "--seed",
-            "1",
-            "--out",
-            s(&data),
-        ],
-    );
+    run(&[
+        "synth",
+        "--category",
+        "head",
+        "--n",
+        "400",
+        "--size",
+        "32",
+        "--seed",
+        "1",
+        "--out",
+        s(&data),
+    ]);
 
     // SSV itself, briefly: its V goes through calibration, evaluation and prediction.
     let ssv = tmp.path().join("ssv");
-    run(
-        "ssv-train",
-        &[
-            "train",
-            "--data",
-            s(&data.join("images")),
-            "--preset",
-            "tiny",
-            "--out",
-            s(&ssv),
-            "--steps",
-            "10",
-            "--batch-size",
-            "4",
-        ],
-    );
+    run(&[
+        "train",
+        "--data",
+        s(&data.join("images")),
+        "--preset",
+        "tiny",
+        "--out",
+        s(&ssv),
+        "--steps",
+        "10",
+        "--batch-size",
+        "4",
+    ]);
     let ssv_report = calibrate_and_eval(
         &ssv.join("v-latest.safetensors"),
         &data,
@@ -134,22 +122,19 @@ fn synth_train_calibrate_eval_predict() {
 
     // The supervised V learns within seconds, so calibration has something to map.
     let sup = tmp.path().join("supervised");
-    run(
-        "ssv-train",
-        &[
-            "supervise",
-            "--labeled",
-            s(&data),
-            "--preset",
-            "tiny",
-            "--out",
-            s(&sup),
-            "--steps",
-            "800",
-            "--lr",
-            "2e-3",
-        ],
-    );
+    run(&[
+        "supervise",
+        "--labeled",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--out",
+        s(&sup),
+        "--steps",
+        "800",
+        "--lr",
+        "2e-3",
+    ]);
     let calibrated = tmp.path().join("sup-cal.safetensors");
     let report = calibrate_and_eval(&sup.join("v-latest.safetensors"), &data, &calibrated);
     assert_eq!(report["n"], 300);
@@ -167,28 +152,14 @@ fn synth_train_calibrate_eval_predict() {
     );
     assert!((mae["mean"].as_f64().unwrap() - ours_mean).abs() < 1e-9);
 
-    // ssv-infer reports the calibrated angles, and with overlays, pictures of them.
-    let overlays = tmp.path().join("overlays");
-    let predicted = run(
-        "ssv-infer",
-        &[
-            "predict",
-            "--model",
-            s(&calibrated),
-            "--overlay-dir",
-            s(&overlays),
-            s(&data.join("images/00000.png")),
-            s(&data.join("images/00001.png")),
-        ],
-    );
-    let lines: Vec<Value> = String::from_utf8(predicted.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(lines.len(), 2);
-    for line in &lines {
-        assert_ne!(line["azimuth_deg"], line["raw"]["azimuth_deg"], "{line}");
+    // The ssv-infer library reports the calibrated angles.
+    let predictor = Predictor::load(&calibrated).unwrap();
+    let images = ["images/00000.png", "images/00001.png"]
+        .map(|f| load_image(data.join(f)).unwrap_or_else(|e| panic!("{f}: {e}")));
+    let predictions = predictor.predict_batch(&images).unwrap();
+    assert_eq!(predictions.len(), 2);
+    for p in &predictions {
+        let calibrated = p.calibrated.expect("a calibrated prediction");
+        assert_ne!(calibrated.azimuth_deg(), p.raw.azimuth_deg(), "{p:?}");
     }
-    assert_eq!(std::fs::read_dir(&overlays).unwrap().count(), 2);
 }

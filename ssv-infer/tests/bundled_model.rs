@@ -4,17 +4,19 @@
 //! refinable model beside it is the same V with its S, for `ssv-train train --init`.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use serde_json::Value;
 
-mod common;
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+/// The repository's root, where the README's command runs: the folder above this crate's.
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("ssv-infer lies in the workspace's root")
 }
 
+/// The bundled files, as the README names them (from the repository's root).
 const MODEL: &str = "ssv-infer/assets/heads-mini.safetensors";
 const SAMPLES: &str = "ssv-infer/assets/samples";
 const REFINABLE: &str = "ssv-infer/assets/heads-mini-refinable.safetensors";
@@ -60,7 +62,7 @@ fn the_readme_opens_with_the_bundled_model_command() {
 fn the_bundled_model_predicts_the_bundled_samples() {
     let tmp = tempfile::tempdir().unwrap();
     let overlays = tmp.path().join("overlays");
-    let out = Command::new(common::binary("ssv-infer"))
+    let out = Command::new(env!("CARGO_BIN_EXE_ssv-infer"))
         .current_dir(repo())
         .args(["predict", "--model", MODEL, "--overlay-dir"])
         .arg(&overlays)

@@ -1,6 +1,7 @@
 //! End-to-end tests of the `ssv-infer` binary: a tiny random-weight checkpoint written with
-//! ssv_core, a folder of generated images in many formats plus broken files, and checks of
-//! the JSON lines, CSV, exit codes, stderr lines, overlays, `info` and `bench`.
+//! ssv_core (without and with a linear or rotation calibration), a folder of generated images
+//! in many formats plus broken files, and checks of the JSON lines, CSV, exit codes, stderr
+//! lines, overlays, the calibration applied to the raw angles, `info` and `bench`.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -13,16 +14,10 @@ use serde_json::Value;
 use ssv_core::calibration::{CalibrationMap, LinearMap};
 use ssv_core::checkpoint::prefix;
 use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
-use ssv_core::{Calibration, Checkpoint, ModelConfig, ViewpointNet};
-
-mod common;
-
-fn binary() -> &'static Path {
-    common::binary("ssv-infer")
-}
+use ssv_core::{Calibration, Checkpoint, ModelConfig, Viewpoint, ViewpointNet};
 
 fn run(args: &[&str]) -> Output {
-    Command::new(binary())
+    Command::new(env!("CARGO_BIN_EXE_ssv-infer"))
         .args(args)
         .output()
         .expect("ssv-infer runs")
@@ -55,6 +50,36 @@ fn random_checkpoint(calibration: Option<Calibration>) -> Checkpoint {
     let mut ckpt = Checkpoint::new(cfg, tensors);
     ckpt.calibration = calibration;
     ckpt
+}
+
+/// The calibration of `Fixture::calibrated_model`: azimuth doubled and shifted by 5 degrees,
+/// tilt negated.
+fn linear_calibration() -> Calibration {
+    Calibration {
+        map: CalibrationMap::Linear {
+            azimuth: LinearMap {
+                slope: 2.0,
+                intercept_deg: 5.0,
+            },
+            elevation: LinearMap::IDENTITY,
+            tilt: LinearMap {
+                slope: -1.0,
+                intercept_deg: 0.0,
+            },
+        },
+        images: vec!["fit.png".into()],
+    }
+}
+
+/// A rotation calibration that moves every angle: `R_az(t) R_el(t)` with `cos t = 0.6` (entries
+/// that are short decimals, so the JSON of `info` gives them back exactly).
+fn rotation_calibration() -> Calibration {
+    Calibration {
+        map: CalibrationMap::Rotation {
+            matrix: [[0.6, 0.64, 0.48], [0.0, 0.6, -0.8], [-0.8, 0.48, 0.36]],
+        },
+        images: vec!["images/00003.png".into(), "images/00007.png".into()],
+    }
 }
 
 fn noise(w: u32, h: u32, seed: u32) -> RgbImage {
@@ -99,21 +124,7 @@ impl Fixture {
         let model = root.join("tiny.safetensors");
         random_checkpoint(None).save(&model).unwrap();
         let calibrated_model = root.join("calibrated.safetensors");
-        let calibration = Calibration {
-            map: CalibrationMap::Linear {
-                azimuth: LinearMap {
-                    slope: 2.0,
-                    intercept_deg: 5.0,
-                },
-                elevation: LinearMap::IDENTITY,
-                tilt: LinearMap {
-                    slope: -1.0,
-                    intercept_deg: 0.0,
-                },
-            },
-            images: vec!["fit.png".into()],
-        };
-        random_checkpoint(Some(calibration))
+        random_checkpoint(Some(linear_calibration()))
             .save(&calibrated_model)
             .unwrap();
 
@@ -584,4 +595,106 @@ fn bench_json_reports_a_consistent_line() {
     let out = run(&["bench", "--preset", "tiny", "--seconds", "0"]);
     assert_eq!(code(&out), 0);
     assert!(stdout(&out).contains("images/s") && stdout(&out).contains("preprocessing excluded"));
+}
+
+/// What `ssv-train calibrate` stores, as ssv-infer reports it: `info` gives the calibration
+/// back as written (method, map and the images it was fitted on), `predict` prints it applied
+/// to V's raw angles, which it leaves as they are, and draws the overlays at the calibrated
+/// angles.
+#[test]
+fn a_stored_calibration_is_reported_by_info_and_applied_by_predict_and_the_overlays() {
+    let fx = Fixture::new();
+    // One V, saved without a calibration and with a rotation one.
+    let mut ckpt = random_checkpoint(None);
+    let plain = fx.root.join("plain.safetensors");
+    ckpt.save(&plain).unwrap();
+    let rotation = rotation_calibration();
+    ckpt.calibration = Some(rotation.clone());
+    let rotated = fx.root.join("rotated.safetensors");
+    ckpt.save(&rotated).unwrap();
+
+    for (model, calibration, method) in [
+        (&fx.calibrated_model, linear_calibration(), "linear"),
+        (&rotated, rotation.clone(), "rotation"),
+    ] {
+        let out = run(&["info", "--json", Fixture::s(model)]);
+        assert_eq!(code(&out), 0, "{}", stderr(&out));
+        let info: Value = serde_json::from_str(stdout(&out).trim()).unwrap();
+        assert_eq!(info["calibration"]["method"], method, "{info}");
+        let reported: Calibration = serde_json::from_value(info["calibration"].clone())
+            .unwrap_or_else(|e| panic!("no calibration in `info --json`: {e}: {info}"));
+        assert_eq!(reported, calibration);
+        let out = run(&["info", Fixture::s(model)]);
+        assert_eq!(code(&out), 0, "{}", stderr(&out));
+        let text = stdout(&out);
+        assert!(!text.contains("calibration:     none"), "{text}");
+        assert!(
+            text.contains(&format!("\"method\": \"{method}\"")),
+            "{text}"
+        );
+        for image in &calibration.images {
+            assert!(text.contains(image.as_str()), "{image} not in\n{text}");
+        }
+    }
+    let out = run(&["info", "--json", Fixture::s(&plain)]);
+    let info: Value = serde_json::from_str(stdout(&out).trim()).unwrap();
+    assert!(info["calibration"].is_null(), "{info}");
+
+    let predict = |model: &Path, overlays: &Path| {
+        let out = run(&[
+            "predict",
+            "--model",
+            Fixture::s(model),
+            "--overlay-dir",
+            Fixture::s(overlays),
+            Fixture::s(&fx.images),
+        ]);
+        assert_eq!(code(&out), 1, "the broken files: {}", stderr(&out));
+        json_lines(&out)
+    };
+    let (plain_overlays, rotated_overlays) = (fx.root.join("plain"), fx.root.join("rotated"));
+    let plain_lines = predict(&plain, &plain_overlays);
+    let rotated_lines = predict(&rotated, &rotated_overlays);
+    assert_eq!(plain_lines.len(), GOOD.len());
+    assert_eq!(rotated_lines.len(), GOOD.len());
+    for (p, r) in plain_lines.iter().zip(&rotated_lines) {
+        assert_eq!(p["path"], r["path"]);
+        let raw = angles(&r["raw"]);
+        for (a, b) in angles(&p["raw"]).iter().zip(raw) {
+            assert!(
+                (a - b).abs() < 1e-9,
+                "the same V, the same raw angles: {p} vs {r}"
+            );
+        }
+        let want = rotation
+            .apply(&Viewpoint::from_deg(raw[0], raw[1], raw[2]))
+            .to_deg();
+        let got = angles(r);
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g - w).abs() < 1e-9,
+                "{r}: calibrated {got:?}, want {want:?}"
+            );
+        }
+        assert!(
+            got.iter().zip(raw).any(|(g, a)| (g - a).abs() > 1e-6),
+            "calibrated, not raw: {r}"
+        );
+    }
+
+    // The overlays show the calibrated angles: the same images, other axes.
+    for (name, w, h) in GOOD {
+        let file = Path::new(name).with_extension("png");
+        let open = |dir: &Path| {
+            image::open(dir.join(&file))
+                .unwrap_or_else(|e| panic!("{}: {e}", dir.join(&file).display()))
+                .to_rgb8()
+        };
+        let (p, r) = (open(&plain_overlays), open(&rotated_overlays));
+        assert_eq!(r.dimensions(), (w, h), "{name}");
+        assert_ne!(
+            p, r,
+            "{name}: the overlay is not drawn at the calibrated angles"
+        );
+    }
 }

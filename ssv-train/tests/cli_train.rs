@@ -1,17 +1,18 @@
 //! End-to-end tests of the `ssv-train` binary at the tiny preset on a generated folder:
 //! the run folder's contents, finite metrics, exact resume, refusal to overwrite a run,
-//! passing over a corrupt checkpoint, `presets`, `bench`, and the exported V in `ssv-infer`.
+//! passing over a corrupt checkpoint, `critic`, refinement with `--init` and `strip`, a config
+//! file over a recipe, clear errors, `presets`, `bench`, Ctrl-C and SIGKILL, and the exported V
+//! predicting with the ssv-infer library.
 
 use std::path::Path;
 use std::process::{Command, Output};
 
 use image::{Rgb, RgbImage};
 use serde_json::Value;
-
-mod common;
+use ssv_infer::{inputs, pipeline, Predictor};
 
 fn ssv_train(args: &[&str]) -> Output {
-    Command::new(common::binary("ssv-train"))
+    Command::new(env!("CARGO_BIN_EXE_ssv-train"))
         .args(args)
         .env("RUST_BACKTRACE", "0")
         .output()
@@ -245,8 +246,8 @@ fn train_resume_and_infer() {
     );
     assert!(!d.join("ckpt-7.safetensors").exists());
 
-    // The exported V runs in ssv-infer (exit 1: the broken file is reported, the rest go on).
-    predicts_finite_angles(&a.join("v-latest.safetensors"), &data, true, Some(1), 16);
+    // The exported V runs in ssv-infer (the broken file fails alone, the rest go on).
+    predicts_finite_angles(&a.join("v-latest.safetensors"), &data, true, 1, 16);
 }
 
 /// The paper's refinement: a trained run continues on a second collection with `--init`, its
@@ -360,32 +361,29 @@ fn refine_on_a_second_collection() {
             assert!(v.is_finite(), "{key} = {v}");
         }
     }
-    predicts_finite_angles(&r.join("v-latest.safetensors"), &images, false, Some(0), 12);
+    predicts_finite_angles(&r.join("v-latest.safetensors"), &images, false, 0, 12);
 }
 
-/// `ssv-infer predict` with `model` on `dir` exits with `code` and prints `n` lines, each with a
-/// finite azimuth.
-fn predicts_finite_angles(model: &Path, dir: &Path, recursive: bool, code: Option<i32>, n: usize) {
-    let mut args = vec!["predict"];
-    if recursive {
-        args.push("--recursive");
-    }
-    let infer = Command::new(common::binary("ssv-infer"))
-        .args(args)
-        .arg("--model")
-        .arg(model)
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert_eq!(infer.status.code(), code, "{}", stderr(&infer));
-    let lines: Vec<Value> = String::from_utf8_lossy(&infer.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(lines.len(), n);
-    assert!(lines
-        .iter()
-        .all(|l| l["azimuth_deg"].as_f64().is_some_and(f64::is_finite)));
+/// The ssv-infer library loads `model` and predicts on the images in `dir` (and its sub-folders
+/// if `recursive`) as `ssv-infer predict` does: `failed` files fail, `n` get a prediction, each
+/// with a finite azimuth.
+fn predicts_finite_angles(model: &Path, dir: &Path, recursive: bool, failed: usize, n: usize) {
+    let predictor =
+        Predictor::load(model).unwrap_or_else(|e| panic!("ssv-infer loads {model:?}: {e}"));
+    let (inputs, unreadable) = inputs::collect(&[dir.to_path_buf()], recursive);
+    assert!(unreadable.is_empty(), "{unreadable:?}");
+    let (predicted, errors): (Vec<_>, Vec<_>) =
+        pipeline::predict_files(&predictor, &inputs, 16, false)
+            .flatten()
+            .partition(Result::is_ok);
+    assert_eq!(errors.len(), failed, "{errors:?}");
+    assert_eq!(predicted.len(), n);
+    assert!(predicted.into_iter().all(|p| p
+        .unwrap()
+        .prediction
+        .viewpoint()
+        .azimuth_deg()
+        .is_finite()));
 }
 
 #[test]
@@ -546,7 +544,7 @@ fn interrupt_saves_and_a_killed_run_resumes() {
     image_folder(&data);
     let run = tmp.path().join("run");
     let args = |steps: &str| {
-        let mut cmd = Command::new(common::binary("ssv-train"));
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_ssv-train"));
         cmd.args([
             "train",
             "--preset",
