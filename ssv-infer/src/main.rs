@@ -21,6 +21,7 @@ use ssv_core::config::PRESETS;
 use ssv_core::{Checkpoint, ModelConfig};
 use ssv_infer::cli::info::ModelInfo;
 use ssv_infer::cli::output::{Format, RecordWriter};
+use ssv_infer::cli::resume::{self, Shard};
 use ssv_infer::cli::{bench, overlay};
 use ssv_infer::{export, inputs, pipeline, Predictor};
 
@@ -106,6 +107,13 @@ struct PredictArgs {
     /// Add V's raw outputs: score, style code, and per angle log_ccss and sign_logits
     #[arg(long)]
     with_head_outputs: bool,
+    /// Only the K-th of N contiguous slices of the input list (K from 1): one job of an array
+    #[arg(long, value_name = "K/N")]
+    shard: Option<Shard>,
+    /// Leave out the paths already recorded in OUT (an earlier run's output, JSON lines or CSV;
+    /// a missing file records none), e.g. `--skip-existing out.jsonl >> out.jsonl`
+    #[arg(long, value_name = "OUT")]
+    skip_existing: Option<PathBuf>,
     /// Image files, or folders of them (jpg jpeg png webp bmp gif tif tiff)
     #[arg(required = true, value_name = "PATH")]
     paths: Vec<PathBuf>,
@@ -169,15 +177,39 @@ fn main() -> ExitCode {
 
 fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
     let predictor = Predictor::load(&args.model)?;
-    let (inputs, input_errors) = inputs::collect(&args.paths, args.recursive);
-    for e in &input_errors {
-        eprintln!("error: {}: {}", e.path.display(), e.error);
-    }
+    let (mut inputs, input_errors) = inputs::collect(&args.paths, args.recursive);
+    // Before --shard and --skip-existing, which may leave nothing to do (and that is no error).
     if inputs.is_empty() && input_errors.is_empty() {
         bail!(
             "no images in the given paths (folders are searched for {})",
             inputs::IMAGE_EXTENSIONS.join(" ")
         );
+    }
+    if let Some(shard) = args.shard {
+        inputs = inputs[shard.range(inputs.len())].to_vec();
+    }
+    let (mut header, mut starts_new_line) = (true, false);
+    if let Some(out) = &args.skip_existing {
+        let recorded = resume::recorded_paths(out).map_err(anyhow::Error::msg)?;
+        if recorded.cut_short {
+            eprintln!(
+                "warning: {}: its last record is incomplete; that image is predicted again",
+                out.display()
+            );
+        }
+        for line in &recorded.ignored_lines {
+            eprintln!(
+                "warning: {}:{line}: not a record of `ssv-infer predict`; ignored",
+                out.display()
+            );
+        }
+        starts_new_line = recorded.needs_newline;
+        inputs.retain(|input| !recorded.paths.contains(&input.path.display().to_string()));
+        // A continuation of a CSV output adds rows, not a second header.
+        header = !(recorded.csv && args.format == Format::Csv);
+    }
+    for e in &input_errors {
+        eprintln!("error: {}: {}", e.path.display(), e.error);
     }
     let overlay_paths = match &args.overlay_dir {
         Some(dir) => {
@@ -189,8 +221,17 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
     };
 
     let style_dim = predictor.config().v.style_dim;
-    let stdout = BufWriter::new(io::stdout().lock());
-    let mut writer = RecordWriter::new(stdout, args.format, args.with_head_outputs, style_dim)?;
+    let mut stdout = BufWriter::new(io::stdout().lock());
+    if starts_new_line && !inputs.is_empty() {
+        writeln!(stdout)?;
+    }
+    let mut writer = RecordWriter::new(
+        stdout,
+        args.format,
+        args.with_head_outputs,
+        style_dim,
+        header,
+    )?;
     let bar = progress_bar(inputs.len());
     let mut failed = input_errors.len();
     let batch = args.batch_size.get();

@@ -11,3 +11,4 @@ pub mod help;
 pub mod info;
 pub mod output;
 pub mod overlay;
+pub mod resume;

@@ -59,9 +59,16 @@ pub struct RecordWriter<W: Write> {
 }
 
 impl<W: Write> RecordWriter<W> {
-    /// `style_dim` is the model's style size: the number of CSV `style_*` columns.
-    pub fn new(mut out: W, format: Format, with_head: bool, style_dim: usize) -> io::Result<Self> {
-        if format == Format::Csv {
+    /// `style_dim` is the model's style size: the number of CSV `style_*` columns; `header`
+    /// writes the CSV header (not when continuing an earlier output).
+    pub fn new(
+        mut out: W,
+        format: Format,
+        with_head: bool,
+        style_dim: usize,
+        header: bool,
+    ) -> io::Result<Self> {
+        if format == Format::Csv && header {
             writeln!(out, "{}", csv_header(with_head, style_dim).join(","))?;
         }
         Ok(Self {
@@ -178,7 +185,7 @@ mod tests {
     }
 
     fn lines(format: Format, with_head: bool, records: &[(&str, Prediction)]) -> Vec<String> {
-        let mut w = RecordWriter::new(Vec::new(), format, with_head, 3).unwrap();
+        let mut w = RecordWriter::new(Vec::new(), format, with_head, 3, true).unwrap();
         for (path, p) in records {
             w.write(path, p).unwrap();
         }
