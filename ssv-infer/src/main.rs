@@ -60,6 +60,7 @@ enum Command {
 }
 
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-infer export --model heads.safetensors --out heads.onnx")]
 struct ExportArgs {
     /// The checkpoint to export (ssv-rs safetensors, or the released VPNet weights)
     #[arg(long, short, value_name = "M.safetensors")]
@@ -88,6 +89,9 @@ fn parse_batch(value: &str) -> Result<export::Batch, String> {
 }
 
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-infer predict --model heads.safetensors --format csv photos/ > angles.csv"
+)]
 struct PredictArgs {
     /// The checkpoint (ssv-rs safetensors, or the released VPNet weights)
     #[arg(long, short, value_name = "M.safetensors")]
@@ -95,6 +99,9 @@ struct PredictArgs {
     /// How each record is printed on stdout
     #[arg(long, value_enum, default_value_t)]
     format: Format,
+    /// The same as --format jsonl
+    #[arg(long, conflicts_with = "format")]
+    json: bool,
     /// Images per forward pass of V
     #[arg(long, default_value = "16", value_name = "N")]
     batch_size: NonZeroUsize,
@@ -120,16 +127,29 @@ struct PredictArgs {
 }
 
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-infer info --model heads.safetensors --verbose")]
 struct InfoArgs {
     /// The checkpoint to describe
-    #[arg(value_name = "M.safetensors")]
-    model: PathBuf,
-    /// One JSON object instead of text
+    #[arg(
+        long,
+        short,
+        value_name = "M.safetensors",
+        required_unless_present = "model_path"
+    )]
+    model: Option<PathBuf>,
+    /// The checkpoint, as a positional argument (the older form of --model)
+    #[arg(value_name = "M.safetensors", conflicts_with = "model")]
+    model_path: Option<PathBuf>,
+    /// Also list the calibration's images and print the whole config
+    #[arg(long, short)]
+    verbose: bool,
+    /// One JSON object with everything, instead of text
     #[arg(long)]
     json: bool,
 }
 
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-infer bench --preset official --batch-size 16")]
 struct BenchArgs {
     /// Network sizes to time, with random weights
     #[arg(long, default_value = "small", value_parser = clap::builder::PossibleValuesParser::new(PRESETS))]
@@ -206,7 +226,7 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
         starts_new_line = recorded.needs_newline;
         inputs.retain(|input| !recorded.paths.contains(&input.path.display().to_string()));
         // A continuation of a CSV output adds rows, not a second header.
-        header = !(recorded.csv && args.format == Format::Csv);
+        header = !(recorded.csv && args.format == Format::Csv && !args.json);
     }
     for e in &input_errors {
         eprintln!("error: {}: {}", e.path.display(), e.error);
@@ -225,13 +245,11 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
     if starts_new_line && !inputs.is_empty() {
         writeln!(stdout)?;
     }
-    let mut writer = RecordWriter::new(
-        stdout,
-        args.format,
-        args.with_head_outputs,
-        style_dim,
-        header,
-    )?;
+    let format = match args.json {
+        true => Format::Jsonl,
+        false => args.format,
+    };
+    let mut writer = RecordWriter::new(stdout, format, args.with_head_outputs, style_dim, header)?;
     let bar = progress_bar(inputs.len());
     let mut failed = input_errors.len();
     let batch = args.batch_size.get();
@@ -304,13 +322,17 @@ fn progress_bar(inputs: usize) -> ProgressBar {
 }
 
 fn info(args: InfoArgs) -> anyhow::Result<ExitCode> {
-    let checkpoint = Checkpoint::load(&args.model, &candle_core::Device::Cpu)?;
-    let info = ModelInfo::new(&args.model.display().to_string(), &checkpoint)
-        .with_context(|| format!("{}: cannot size the network", args.model.display()))?;
+    let model = args
+        .model
+        .or(args.model_path)
+        .context("give --model M.safetensors")?;
+    let checkpoint = Checkpoint::load(&model, &candle_core::Device::Cpu)?;
+    let info = ModelInfo::new(&model.display().to_string(), &checkpoint)
+        .with_context(|| format!("{}: cannot size the network", model.display()))?;
     let mut out = io::stdout().lock();
     match args.json {
         true => writeln!(out, "{}", serde_json::to_string(&info)?)?,
-        false => writeln!(out, "{info}")?,
+        false => write!(out, "{}", info.text(args.verbose)?)?,
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -364,5 +386,12 @@ mod tests {
     fn every_argument_has_help_text() {
         let missing = ssv_infer::cli::help::arguments_without_help(&super::Cli::command());
         assert!(missing.is_empty(), "no help text: {missing:?}");
+    }
+
+    /// Every subcommand's `--help` ends with an example that parses.
+    #[test]
+    fn every_subcommand_has_an_example_that_parses() {
+        let problems = ssv_infer::cli::help::example_problems(&super::Cli::command());
+        assert!(problems.is_empty(), "{problems:#?}");
     }
 }

@@ -537,7 +537,8 @@ fn overlays_are_written_at_original_size_with_the_axes_drawn() {
 #[test]
 fn info_prints_the_config_size_cost_and_calibration() {
     let fx = Fixture::new();
-    let out = run(&["info", Fixture::s(&fx.model)]);
+    // The positional form of --model is kept; --verbose adds the whole config.
+    let out = run(&["info", "--verbose", Fixture::s(&fx.model)]);
     assert_eq!(code(&out), 0, "{}", stderr(&out));
     let text = stdout(&out);
     let params = parameter_count(&viewpoint_net_shapes(&ModelConfig::tiny().v, "v").unwrap());
@@ -624,14 +625,22 @@ fn a_stored_calibration_is_reported_by_info_and_applied_by_predict_and_the_overl
         let reported: Calibration = serde_json::from_value(info["calibration"].clone())
             .unwrap_or_else(|e| panic!("no calibration in `info --json`: {e}: {info}"));
         assert_eq!(reported, calibration);
-        let out = run(&["info", Fixture::s(model)]);
+        // Short by default: the method, its map and how many images it was fitted on.
+        let out = run(&["info", "--model", Fixture::s(model)]);
         assert_eq!(code(&out), 0, "{}", stderr(&out));
         let text = stdout(&out);
-        assert!(!text.contains("calibration:     none"), "{text}");
         assert!(
-            text.contains(&format!("\"method\": \"{method}\"")),
+            text.contains(&format!("calibration:     {method}: ")),
             "{text}"
         );
+        let fitted = format!("fitted on {} images", calibration.images.len());
+        assert!(text.contains(&fitted), "{text}");
+        assert!(!text.contains("config:"), "{text}");
+        for image in &calibration.images {
+            assert!(!text.contains(image.as_str()), "{image} in\n{text}");
+        }
+        // --verbose lists the images.
+        let text = stdout(&run(&["info", "--model", Fixture::s(model), "--verbose"]));
         for image in &calibration.images {
             assert!(text.contains(image.as_str()), "{image} not in\n{text}");
         }

@@ -73,7 +73,9 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {}", error_chain(e.as_ref()));
-            ExitCode::FAILURE
+            // As in ssv-infer: 2 for a usage, model, config or data error (clap's own code for
+            // usage errors); 1 is for a run in which some inputs failed.
+            ExitCode::from(2)
         }
     }
 }
@@ -104,5 +106,12 @@ mod tests {
     fn every_argument_has_help_text() {
         let missing = ssv_infer::cli::help::arguments_without_help(&super::Cli::command());
         assert!(missing.is_empty(), "no help text: {missing:?}");
+    }
+
+    /// Every subcommand's `--help` ends with an example that parses.
+    #[test]
+    fn every_subcommand_has_an_example_that_parses() {
+        let problems = ssv_infer::cli::help::example_problems(&super::Cli::command());
+        assert!(problems.is_empty(), "{problems:#?}");
     }
 }

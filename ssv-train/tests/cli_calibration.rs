@@ -113,18 +113,26 @@ fn calibrate(model: &Path, labeled: &Path, out: &Path, extra: &[&str]) -> Output
     run(&args)
 }
 
-fn eval_json(model: &Path, labeled: &Path) -> (Value, String) {
-    let out = ok(run(&[
+/// `eval --json`'s report and stderr, after checking the exit code: 0, or 1 when `some_fail`
+/// (unreadable images skipped, as `ssv-infer predict` exits when some inputs fail).
+fn eval_json_exiting(model: &Path, labeled: &Path, some_fail: bool) -> (Value, String) {
+    let out = run(&[
         "eval",
         "--model",
         s(model),
         "--labeled",
         s(labeled),
         "--json",
-    ]));
+    ]);
+    let code = i32::from(some_fail);
+    assert_eq!(out.status.code(), Some(code), "{}", stderr(&out));
     let text = stdout(&out);
     assert_eq!(text.lines().count(), 1, "exactly one JSON line: {text}");
     (serde_json::from_str(text.trim()).unwrap(), stderr(&out))
+}
+
+fn eval_json(model: &Path, labeled: &Path) -> (Value, String) {
+    eval_json_exiting(model, labeled, false)
 }
 
 /// The keys and types of the eval / baseline JSON line.
@@ -316,12 +324,12 @@ fn calibrate_eval_predict_and_baseline() {
         assert!(stderr(&out).contains("lambda"), "{}", stderr(&out));
     }
 
-    // An unreadable labeled image is skipped by name and not counted.
+    // An unreadable labeled image is skipped by name and not counted, and the exit code says so.
     let mut labels = std::fs::read_to_string(labeled.join("labels.csv")).unwrap();
     labels.push_str("images/broken.png,0,0,0\n");
     std::fs::write(labeled.join("labels.csv"), labels).unwrap();
     std::fs::write(images.join("broken.png"), b"not a png").unwrap();
-    let (skipping, skip_stderr) = eval_json(&cal, &labeled);
+    let (skipping, skip_stderr) = eval_json_exiting(&cal, &labeled, true);
     assert_eq!(skipping["n"], (TOTAL - N_CAL) as u64);
     assert!(
         skip_stderr.contains("broken.png") && skip_stderr.contains("1 unreadable skipped"),
@@ -338,7 +346,7 @@ fn bad_labeled_folders_get_clear_errors() {
     let model = tmp.path().join("missing-model.safetensors");
     let fails = |args: &[&str], wants: &[&str]| {
         let out = run(args);
-        assert!(!out.status.success(), "{args:?} succeeded");
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
         let err = stderr(&out);
         assert!(!err.contains("panicked"), "{err}");
         for want in wants {

@@ -301,7 +301,7 @@ fn refine_on_a_second_collection() {
 
     let v_only = a.join("v-latest.safetensors");
     let out = refine(&v_only, &tmp.path().join("r0"), &[]);
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     let message = stderr(&out);
     assert!(
         message.contains("v-latest.safetensors") && message.contains("V only"),
@@ -313,7 +313,7 @@ fn refine_on_a_second_collection() {
         &tmp.path().join("r1"),
         &["--preset", "small"],
     );
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     let message = stderr(&out);
     assert!(
         message.contains("ckpt-3.safetensors") && message.contains("other network sizes"),
@@ -332,7 +332,7 @@ fn refine_on_a_second_collection() {
         ])
     };
     let out = strip(&v_only);
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(
         stderr(&out).contains("v-latest.safetensors"),
         "{}",
@@ -393,7 +393,7 @@ fn bad_inputs_get_clear_errors() {
     std::fs::create_dir_all(&empty).unwrap();
     std::fs::write(empty.join("a.png"), b"garbage").unwrap();
     let out = train(&empty, &tmp.path().join("run"), &["--steps", "2"]);
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(
         stderr(&out).contains(empty.to_str().unwrap()),
         "names the folder: {}",
@@ -407,14 +407,14 @@ fn bad_inputs_get_clear_errors() {
         &tmp.path().join("run2"),
         &["--steps", "2", "--config", cfg.to_str().unwrap()],
     );
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(stderr(&out).contains("bad.json"), "{}", stderr(&out));
     let out = train(
         &empty,
         &tmp.path().join("run3"),
         &["--steps", "2", "--recipe", "fast"],
     );
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(
         stderr(&out).contains("released"),
         "lists the recipes: {}",

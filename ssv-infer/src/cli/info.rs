@@ -4,6 +4,7 @@
 use std::fmt;
 
 use serde::Serialize;
+use ssv_core::calibration::CalibrationMap;
 use ssv_core::checkpoint::{prefix, Origin};
 use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
 use ssv_core::{Calibration, Checkpoint, ModelConfig};
@@ -42,8 +43,12 @@ impl ModelInfo {
     }
 }
 
-impl fmt::Display for ModelInfo {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+impl ModelInfo {
+    /// The text report: short, with the calibration summarised (its method, map and how many
+    /// images it was fitted on); `verbose` adds those images' names and the whole config.
+    pub fn text(&self, verbose: bool) -> Result<String, fmt::Error> {
+        use fmt::Write;
+        let mut f = String::new();
         let r = self.config.v.resolution;
         writeln!(f, "file:            {}", self.path)?;
         writeln!(f, "origin:          {}", self.origin)?;
@@ -58,9 +63,48 @@ impl fmt::Display for ModelInfo {
         writeln!(f, "ignored tensors: {}", self.ignored_tensors)?;
         match &self.calibration {
             None => writeln!(f, "calibration:     none")?,
-            Some(c) => writeln!(f, "calibration:     {}", pretty(c)?)?,
+            Some(c) => {
+                writeln!(f, "calibration:     {}", summary(&c.map))?;
+                writeln!(f, "                 fitted on {} images", c.images.len())?;
+                if verbose {
+                    for image in &c.images {
+                        writeln!(f, "                   {image}")?;
+                    }
+                }
+            }
         }
-        write!(f, "config:          {}", pretty(&self.config)?)
+        if verbose {
+            writeln!(f, "config:          {}", pretty(&self.config)?)?;
+        }
+        Ok(f)
+    }
+}
+
+/// A calibration map in one line.
+fn summary(map: &CalibrationMap) -> String {
+    match map {
+        CalibrationMap::Linear {
+            azimuth,
+            elevation,
+            tilt,
+        } => {
+            let line = |name: &str, m: &ssv_core::calibration::LinearMap| {
+                format!("{name} = {:.4} x {:+.2}", m.slope, m.intercept_deg)
+            };
+            format!(
+                "linear: {}, {}, {} (degrees)",
+                line("azimuth", azimuth),
+                line("elevation", elevation),
+                line("tilt", tilt)
+            )
+        }
+        CalibrationMap::Rotation { matrix } => {
+            let rows: Vec<String> = matrix
+                .iter()
+                .map(|r| format!("[{:.4}, {:.4}, {:.4}]", r[0], r[1], r[2]))
+                .collect();
+            format!("rotation: Q = [{}]", rows.join(", "))
+        }
     }
 }
 

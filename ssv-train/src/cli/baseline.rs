@@ -8,10 +8,13 @@ use ssv_core::config::PRESETS;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::{preset, report, warn, DrawArgs, JsonArg, LabeledArg};
+use super::{exit_code, preset, report, warn, DrawArgs, JsonArg, LabeledArg};
 
 /// Ridge regression from an untrained V's features, fitted on the calibration's images
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train baseline --preset mini-16 --labeled heads/test --n 100"
+)]
 pub struct BaselineArgs {
     /// V to take features from (else a fresh one: --preset and --init-seed)
     #[arg(long, value_name = "V.safetensors", required_unless_present = "preset")]
@@ -60,6 +63,7 @@ impl BaselineArgs {
             outcome.loo_rmse_deg,
             outcome.skipped.len()
         );
-        report(&outcome.report, json)
+        report(&outcome.report, json)?;
+        Ok(exit_code(&outcome.skipped))
     }
 }

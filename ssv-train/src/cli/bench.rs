@@ -8,6 +8,7 @@ use super::NetArgs;
 
 /// Time a full SSV iteration and its parts on random data
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-train bench --preset mini-16 --repeats 10")]
 pub struct BenchArgs {
     #[command(flatten)]
     pub net: NetArgs,

@@ -7,10 +7,13 @@ use ssv_train::calibrate::{self, CalibrateOptions, Method};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::{warn, DrawArgs, LabeledArg};
+use super::{exit_code, warn, DrawArgs, LabeledArg};
 
 /// Fit the map from V's angles to a labeled folder's on --n of its images (into --out)
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train calibrate --model run/v-latest.safetensors --labeled heads/test --out v-cal.safetensors"
+)]
 pub struct CalibrateArgs {
     /// The V to calibrate: a run's v-latest.safetensors or one of its checkpoints
     #[arg(long, value_name = "V.safetensors")]
@@ -55,7 +58,7 @@ impl CalibrateArgs {
             "on the calibration images: MAE mean {:.2} deg, median geodesic {:.2} deg",
             summary.fit.mae_deg.mean, summary.fit.median_geodesic_deg
         );
-        Ok(ExitCode::SUCCESS)
+        Ok(exit_code(&summary.skipped))
     }
 }
 

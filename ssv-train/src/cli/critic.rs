@@ -10,6 +10,9 @@ use super::{at_least_two, DeviceArg, JsonArg};
 /// Whether V's critic has learned its training images by heart (ADA's heuristics r_v and
 /// r_t): its scores on training images, held-out real images and S's images
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train critic --model run/ckpt-2000.safetensors --train heads/train/images --held-out heads/test/images"
+)]
 pub struct CriticArgs {
     /// A run checkpoint (ckpt-STEP.safetensors of a training run)
     #[arg(long, value_name = "CKPT.safetensors")]

@@ -6,10 +6,11 @@ use ssv_train::calibrate::{self};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::{report, warn, JsonArg, LabeledArg};
+use super::{exit_code, report, warn, JsonArg, LabeledArg};
 
 /// Score a calibrated V on the labeled images its calibration was not fitted on
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-train eval --model v-cal.safetensors --labeled heads/test")]
 pub struct EvalArgs {
     /// A calibrated V (what `ssv-train calibrate --out` wrote)
     #[arg(long, value_name = "V.safetensors")]
@@ -42,6 +43,7 @@ impl EvalArgs {
             outcome.excluded,
             outcome.skipped.len()
         );
-        report(&outcome.report, json)
+        report(&outcome.report, json)?;
+        Ok(exit_code(&outcome.skipped))
     }
 }

@@ -10,6 +10,9 @@ use super::{at_least_two, DeviceArg, JsonArg};
 /// Kernel inception distance (KID) between the images a run's moving-average S draws (or a
 /// second folder) and a real folder: realism and coverage in one number (0: alike)
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train kid --model run/ckpt-2000.safetensors --real heads/train/images --n 2000"
+)]
 pub struct KidArgs {
     /// A run checkpoint (ckpt-STEP.safetensors of a training run)
     #[arg(

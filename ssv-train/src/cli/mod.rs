@@ -119,6 +119,15 @@ pub fn preset(name: &str) -> Result<ModelConfig> {
     ModelConfig::preset(name).with_context(|| format!("unknown preset {name}"))
 }
 
+/// The exit code of a command over labeled images: 1 when some could not be read (the rest
+/// were used), as `ssv-infer predict` exits when some inputs fail.
+pub fn exit_code(skipped: &[Skipped]) -> ExitCode {
+    match skipped.is_empty() {
+        true => ExitCode::SUCCESS,
+        false => ExitCode::from(1),
+    }
+}
+
 pub fn warn(warnings: &[String], skipped: &[Skipped]) {
     for w in warnings {
         eprintln!("warning: {w}");
@@ -128,12 +137,12 @@ pub fn warn(warnings: &[String], skipped: &[Skipped]) {
     }
 }
 
-pub fn report(report: &ssv_train::metrics::EvalReport, json: bool) -> Result<ExitCode> {
+pub fn report(report: &ssv_train::metrics::EvalReport, json: bool) -> Result<()> {
     match json {
         true => println!("{}", serde_json::to_string(report)?),
         false => print!("{}", report.table()),
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(())
 }
 
 /// Steps, rate and loss on stderr when it is a terminal; hidden otherwise.

@@ -10,6 +10,7 @@ use super::preset;
 
 /// List the presets with their resolution, style size and GMACs per image
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-train presets --json")]
 pub struct PresetsArgs {
     /// JSON instead of a table
     #[arg(long)]

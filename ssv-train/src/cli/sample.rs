@@ -10,6 +10,9 @@ use super::DeviceArg;
 /// Write S's images at sampled viewpoints as a labeled folder (images/, labels.csv), so
 /// that a V can be scored on them: how faithfully S draws the viewpoint it is given
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train sample --model run/ckpt-2000.safetensors --n 100 --out samples/"
+)]
 pub struct SampleArgs {
     /// A run checkpoint (ckpt-STEP.safetensors of a training run)
     #[arg(long, value_name = "CKPT.safetensors")]

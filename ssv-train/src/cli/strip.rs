@@ -10,6 +10,9 @@ use std::process::ExitCode;
 /// Write a refinable model: a run checkpoint's V, S and S's moving average without the
 /// optimiser state, for `train --init` on a new collection
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train strip --model run/ckpt-6000.safetensors --out v.safetensors"
+)]
 pub struct StripArgs {
     /// A run checkpoint (RUN/ckpt-STEP.safetensors)
     #[arg(long)]

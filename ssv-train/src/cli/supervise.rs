@@ -14,6 +14,9 @@ use super::{progress_bar, BudgetArgs, NetArgs};
 
 /// Train V directly on a labeled folder (the reproduction's supervised upper bound)
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train supervise --labeled heads/train --preset mini-16 --out supervised --minutes 45"
+)]
 pub struct SuperviseArgs {
     /// Labeled folder: DIR/labels.csv (file,azimuth_deg,elevation_deg,tilt_deg) and images
     #[arg(long)]

@@ -8,6 +8,7 @@ use std::process::ExitCode;
 
 /// Render a labeled synthetic collection: DIR/images/*.png and DIR/labels.csv
 #[derive(Args)]
+#[command(after_help = "Example:\n  ssv-train synth --category head --n 20000 --out heads/train")]
 pub struct SynthArgs {
     /// head or car
     #[arg(long)]

@@ -16,6 +16,9 @@ use super::{preset, BudgetArgs, DeviceArg};
 
 /// Train V and S from a folder of unlabeled images
 #[derive(Args)]
+#[command(
+    after_help = "Example:\n  ssv-train train --data heads/train/images --preset mini-16 --out run --steps 6000"
+)]
 pub struct TrainArgs {
     /// Image folder (searched recursively: jpg, png, webp, bmp)
     #[arg(long)]
