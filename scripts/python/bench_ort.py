@@ -249,21 +249,34 @@ def bench(v: dict, weights: dict, batch: int, threads: int, repeats: int, second
     model = build_graph(v, weights, batch)
     macs = macs_per_image(v)
     assert graph_macs(model) == batch * macs, (graph_macs(model), batch * macs)
-    sess = session(model, threads)
+    return timed(session(model, threads), OUTPUTS, v, batch, threads, repeats, seconds)
+
+
+def timed(
+    sess: ort.InferenceSession,
+    outputs: list[str] | None,
+    v: dict,
+    batch: int,
+    threads: int,
+    repeats: int,
+    seconds: float,
+) -> dict:
+    """Median time of `sess.run(outputs)` on a batch of random images, as `bench` reports it."""
+    macs = macs_per_image(v)
     r = v["resolution"]
     images = np.random.default_rng(2).uniform(-1, 1, (batch, 3, r, r)).astype(np.float32)
     feed = {"images": images}
     # Warm-up: up to three runs, fewer for heavy batches.
     start = time.perf_counter()
     for _ in range(3):
-        sess.run(OUTPUTS, feed)
+        sess.run(outputs, feed)
         if time.perf_counter() - start > 2.0:
             break
     times = []
     cpu0, start = time.process_time(), time.perf_counter()
     while len(times) < max(repeats, 2) or time.perf_counter() - start < seconds:
         t0 = time.perf_counter()
-        sess.run(OUTPUTS, feed)
+        sess.run(outputs, feed)
         times.append(time.perf_counter() - t0)
     cpu_share = (time.process_time() - cpu0) / ((time.perf_counter() - start) * threads)
     median = statistics.median(times)
@@ -291,6 +304,9 @@ def main() -> int:
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--preset", choices=sorted(PRESETS), default="small")
     which.add_argument("--config", help="a VConfig or ModelConfig JSON file")
+    which.add_argument(
+        "--onnx", help="time this model file (`ssv-infer export`, dynamic batch) instead"
+    )
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 16])
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     ap.add_argument("--repeats", type=int, default=10, help="at least this many timed runs")
@@ -299,6 +315,19 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
+    if args.onnx:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = args.threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sess = ort.InferenceSession(args.onnx, opts, providers=["CPUExecutionProvider"])
+        meta = sess.get_modelmeta().custom_metadata_map
+        v = json.loads(meta["ssv.v_config"])
+        for batch in args.batch:
+            result = timed(sess, None, v, batch, args.threads, args.repeats, args.seconds)
+            print(json.dumps({"preset": meta["ssv.preset"], "model": args.onnx, **result}))
+        return 0
     if args.config:
         config = json.loads(Path(args.config).read_text())
         v, name = config.get("v", config), config.get("preset", args.config)
