@@ -7,14 +7,12 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::Device;
 use image::{DynamicImage, ImageBuffer, ImageFormat, Luma, Rgb, RgbImage, Rgba, RgbaImage};
 use serde_json::Value;
 use ssv_core::calibration::{CalibrationMap, LinearMap};
-use ssv_core::checkpoint::prefix;
 use ssv_core::shapes::{parameter_count, viewpoint_net_shapes};
-use ssv_core::{Calibration, Checkpoint, ModelConfig, Viewpoint, ViewpointNet};
+use ssv_core::{Calibration, Checkpoint, ModelConfig, Viewpoint};
 
 fn run(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_ssv-infer"))
@@ -36,18 +34,8 @@ fn stderr(out: &Output) -> String {
 }
 
 fn random_checkpoint(calibration: Option<Calibration>) -> Checkpoint {
-    let cfg = ModelConfig::tiny();
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-    ViewpointNet::new(&cfg.v, vb.pp(prefix::V)).unwrap();
-    let tensors = varmap
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    let mut ckpt = Checkpoint::new(cfg, tensors);
+    let mut ckpt =
+        ssv_infer::cli::bench::random_checkpoint(&ModelConfig::tiny(), &Device::Cpu).unwrap();
     ckpt.calibration = calibration;
     ckpt
 }

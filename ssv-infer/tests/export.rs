@@ -8,30 +8,18 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Tensor};
 use image::{Rgb, RgbImage};
 use serde_json::Value;
 use ssv_core::calibration::{CalibrationMap, LinearMap};
-use ssv_core::checkpoint::prefix;
-use ssv_core::{Calibration, Checkpoint, ModelConfig, ViewpointNet};
+use ssv_core::{Calibration, Checkpoint, ModelConfig};
 use ssv_infer::preprocess;
 
 const BIN: &str = env!("CARGO_BIN_EXE_ssv-infer");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
 fn random_checkpoint(cfg: ModelConfig, calibration: Option<Calibration>) -> Checkpoint {
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-    ViewpointNet::new(&cfg.v, vb.pp(prefix::V)).unwrap();
-    let tensors = varmap
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    let mut checkpoint = Checkpoint::new(cfg, tensors);
+    let mut checkpoint = ssv_infer::cli::bench::random_checkpoint(&cfg, &Device::Cpu).unwrap();
     checkpoint.calibration = calibration;
     checkpoint
 }
