@@ -32,6 +32,7 @@
 #[cfg(feature = "cli")]
 #[doc(hidden)]
 pub mod cli;
+pub mod crop;
 pub mod error;
 #[cfg(feature = "onnx")]
 pub mod export;
