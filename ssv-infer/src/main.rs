@@ -19,10 +19,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use ssv_core::config::PRESETS;
 use ssv_core::{Checkpoint, ModelConfig};
+use ssv_infer::cli::boxes;
 use ssv_infer::cli::info::ModelInfo;
+use ssv_infer::cli::output::BoxRef;
 use ssv_infer::cli::output::{Format, RecordWriter};
 use ssv_infer::cli::resume::{self, Shard};
 use ssv_infer::cli::{bench, overlay};
+use ssv_infer::crop::PixelBox;
 use ssv_infer::{export, inputs, pipeline, Predictor};
 
 // See `ssv_infer::cli::allocator` for why and what it measured.
@@ -121,10 +124,21 @@ struct PredictArgs {
     /// a missing file records none), e.g. `--skip-existing out.jsonl >> out.jsonl`
     #[arg(long, value_name = "OUT")]
     skip_existing: Option<PathBuf>,
+    /// Objects by their boxes in larger images: CSV `path,x0,y0,x1,y1[,id]` or JSON lines with
+    /// those fields, paths relative to FILE's folder (instead of PATHs)
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["paths", "skip_existing"])]
+    boxes: Option<PathBuf>,
+    /// With --boxes: the crop's side is the box's longer side times 1 + MARGIN
+    #[arg(long, default_value_t = DEFAULT_MARGIN, requires = "boxes")]
+    margin: f64,
     /// Image files, or folders of them (jpg jpeg png webp bmp gif tif tiff)
-    #[arg(required = true, value_name = "PATH")]
+    #[arg(required_unless_present = "boxes", value_name = "PATH")]
     paths: Vec<PathBuf>,
 }
+
+/// `--margin`'s default: about the border the synthetic training crops leave around a head
+/// (not yet measured on detector boxes).
+const DEFAULT_MARGIN: f64 = 0.25;
 
 #[derive(Args)]
 #[command(after_help = "Example:\n  ssv-infer info --model heads.safetensors --verbose")]
@@ -197,6 +211,9 @@ fn main() -> ExitCode {
 
 fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
     let predictor = Predictor::load(&args.model)?;
+    if let Some(file) = &args.boxes {
+        return predict_boxes(&args, &predictor, file);
+    }
     let (mut inputs, input_errors) = inputs::collect(&args.paths, args.recursive);
     // Before --shard and --skip-existing, which may leave nothing to do (and that is no error).
     if inputs.is_empty() && input_errors.is_empty() {
@@ -249,7 +266,8 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
         true => Format::Jsonl,
         false => args.format,
     };
-    let mut writer = RecordWriter::new(stdout, format, args.with_head_outputs, style_dim, header)?;
+    let head = (args.with_head_outputs, style_dim);
+    let mut writer = RecordWriter::new(stdout, format, head, false, header)?;
     let bar = progress_bar(inputs.len());
     let mut failed = input_errors.len();
     let batch = args.batch_size.get();
@@ -262,7 +280,7 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
             match outcome {
                 Ok(p) => {
                     let path = inputs[i].path.display().to_string();
-                    if let Err(e) = writer.write(&path, &p.prediction) {
+                    if let Err(e) = writer.write(&path, &p.prediction, None) {
                         return stdout_failed(e, failed);
                     }
                     if let Some(image) = p.image {
@@ -295,6 +313,76 @@ fn predict(args: PredictArgs) -> anyhow::Result<ExitCode> {
             bar.suspend(|| eprintln!("error: {e}"));
         }
         failed += overlay_errors.len();
+    }
+    bar.finish_and_clear();
+    Ok(exit_code(failed))
+}
+
+/// `predict --boxes FILE`: one record per box, in the file's order; a line without a valid
+/// box, an image that cannot be read and a box outside its image each print `error:
+/// FILE:LINE: reason`, and the run goes on.
+fn predict_boxes(
+    args: &PredictArgs,
+    predictor: &Predictor,
+    file: &std::path::Path,
+) -> anyhow::Result<ExitCode> {
+    let boxes = boxes::read(file).map_err(anyhow::Error::msg)?;
+    let mut entries = boxes.entries;
+    if let Some(shard) = args.shard {
+        entries = entries[shard.range(entries.len())].to_vec();
+    }
+    for (line, reason) in &boxes.errors {
+        eprintln!("error: {}:{line}: {reason}", file.display());
+    }
+    if let Some(dir) = &args.overlay_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let format = match args.json {
+        true => Format::Jsonl,
+        false => args.format,
+    };
+    let stdout = BufWriter::new(io::stdout().lock());
+    let head = (args.with_head_outputs, predictor.config().v.style_dim);
+    let mut writer = RecordWriter::new(stdout, format, head, true, true)?;
+    let pairs: Vec<(PathBuf, PixelBox)> =
+        entries.iter().map(|e| (e.path.clone(), e.bbox)).collect();
+    let bar = progress_bar(entries.len());
+    let mut failed = boxes.errors.len();
+    let batch = args.batch_size.get();
+    let keep = args.overlay_dir.is_some();
+    let batches = pipeline::predict_boxes(predictor, &pairs, args.margin, batch, keep);
+    for (index, outcomes) in batches.enumerate() {
+        for (entry, outcome) in entries[index * batch..].iter().zip(outcomes) {
+            bar.inc(1);
+            let p = match outcome {
+                Ok(p) => p,
+                Err(e) => {
+                    bar.suspend(|| eprintln!("error: {}:{}: {e}", file.display(), entry.line));
+                    failed += 1;
+                    continue;
+                }
+            };
+            let boxed = BoxRef {
+                bbox: &entry.bbox,
+                id: entry.id.as_deref(),
+            };
+            let path = entry.path.display().to_string();
+            if let Err(e) = writer.write(&path, &p.prediction, Some(boxed)) {
+                return stdout_failed(e, failed);
+            }
+            if let (Some(dir), Some(image)) = (&args.overlay_dir, &p.image) {
+                let stem = entry.path.file_stem().unwrap_or_default().to_string_lossy();
+                let out = dir.join(format!("{stem}-line{}.png", entry.line));
+                let drawn = overlay::draw_box_axes(image, &p.prediction.viewpoint(), &entry.bbox);
+                if let Err(e) = drawn.save_with_format(&out, image::ImageFormat::Png) {
+                    bar.suspend(|| eprintln!("error: {}: {e}", out.display()));
+                    failed += 1;
+                }
+            }
+        }
+        if let Err(e) = writer.flush() {
+            return stdout_failed(e, failed);
+        }
     }
     bar.finish_and_clear();
     Ok(exit_code(failed))

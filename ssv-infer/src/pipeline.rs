@@ -3,9 +3,13 @@
 //! (so a caller can stream them). A file that fails is reported in its place; the rest of its
 //! batch is still predicted.
 
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
 use image::{DynamicImage, RgbImage};
 use rayon::prelude::*;
 
+use crate::crop::{self, PixelBox};
 use crate::error::InferError;
 use crate::inputs::Input;
 use crate::preprocess::load_image;
@@ -71,7 +75,7 @@ pub fn predict_files<'a>(
 }
 
 fn predict_chunk(predictor: &Predictor, chunk: &[Input], keep_images: bool) -> Vec<Outcome> {
-    let decoded: Vec<Result<(RgbImage, Option<DynamicImage>), InferError>> = chunk
+    let decoded: Vec<Decoded> = chunk
         .par_iter()
         .map(|input| {
             let image = load_image(&input.path)?;
@@ -81,6 +85,15 @@ fn predict_chunk(predictor: &Predictor, chunk: &[Input], keep_images: bool) -> V
             Ok((prepared, keep_images.then_some(image)))
         })
         .collect();
+    let paths: Vec<&Path> = chunk.iter().map(|i| i.path.as_path()).collect();
+    predict_decoded(predictor, decoded, &paths)
+}
+
+/// An item's image as V reads it, and the decoded image when it is kept.
+type Decoded = Result<(RgbImage, Option<DynamicImage>), InferError>;
+
+/// One batch of V on the items that decoded; the others keep their errors, in place.
+fn predict_decoded(predictor: &Predictor, decoded: Vec<Decoded>, paths: &[&Path]) -> Vec<Outcome> {
     let mut prepared = Vec::with_capacity(decoded.len());
     let slots: Vec<Result<Option<DynamicImage>, InferError>> = decoded
         .into_iter()
@@ -97,18 +110,70 @@ fn predict_chunk(predictor: &Predictor, chunk: &[Input], keep_images: bool) -> V
     };
     slots
         .into_iter()
-        .zip(chunk)
-        .map(|(slot, input)| {
+        .zip(paths)
+        .map(|(slot, path)| {
             let image = slot?;
             match &mut predictions {
                 Ok(it) => it
                     .next()
                     .map(|prediction| Predicted { prediction, image })
-                    .ok_or_else(|| {
-                        InferError::prediction(&input.path, "V returned too few predictions")
-                    }),
-                Err(e) => Err(InferError::prediction(&input.path, e)),
+                    .ok_or_else(|| InferError::prediction(path, "V returned too few predictions")),
+                Err(e) => Err(InferError::prediction(path, e)),
             }
         })
         .collect()
+}
+
+/// As [`predict_files`] for objects given by their boxes in larger images: each `(image,
+/// box)` is cropped as [`crate::crop::prepare_box`] does with `margin`. An image with several
+/// boxes in one batch is decoded once.
+///
+/// ```
+/// use ssv_infer::{crop::PixelBox, pipeline::predict_boxes, Predictor};
+/// let predictor = Predictor::load("assets/heads-mini.safetensors").unwrap();
+/// let image = std::path::PathBuf::from("assets/samples/00000.png");
+/// let boxes = [
+///     (image.clone(), PixelBox::new(0.0, 0.0, 64.0, 64.0).unwrap()),
+///     (image, PixelBox::new(100.0, 100.0, 120.0, 120.0).unwrap()),
+/// ];
+/// let outcomes: Vec<_> = predict_boxes(&predictor, &boxes, 0.0, 8, false).flatten().collect();
+/// // The whole 64 x 64 image as its box predicts as the image itself; the second box is
+/// // outside it.
+/// let whole = predictor.predict(&ssv_infer::preprocess::load_image(&boxes[0].0).unwrap());
+/// assert_eq!(outcomes[0].as_ref().unwrap().prediction, whole.unwrap());
+/// assert!(outcomes[1].is_err());
+/// ```
+pub fn predict_boxes<'a>(
+    predictor: &'a Predictor,
+    boxes: &'a [(PathBuf, PixelBox)],
+    margin: f64,
+    batch_size: usize,
+    keep_images: bool,
+) -> impl Iterator<Item = Vec<Outcome>> + 'a {
+    boxes.chunks(batch_size.max(1)).map(move |chunk| {
+        let mut unique: Vec<&Path> = chunk.iter().map(|(p, _)| p.as_path()).collect();
+        unique.sort();
+        unique.dedup();
+        let images: HashMap<&Path, Result<DynamicImage, InferError>> =
+            unique.into_par_iter().map(|p| (p, load_image(p))).collect();
+        let resolution = predictor.resolution();
+        let decoded: Vec<Decoded> = chunk
+            .par_iter()
+            .map(|(path, bbox)| {
+                let image = images[path.as_path()].as_ref().map_err(|e| match e {
+                    InferError::Image { path, kind, detail } => InferError::Image {
+                        path: path.clone(),
+                        kind: *kind,
+                        detail: detail.clone(),
+                    },
+                    other => InferError::prediction(path, other),
+                })?;
+                let prepared = crop::prepare_box(image, bbox, margin, resolution)
+                    .map_err(|e| InferError::prediction(path, e))?;
+                Ok((prepared, keep_images.then(|| image.clone())))
+            })
+            .collect();
+        let paths: Vec<&Path> = chunk.iter().map(|(p, _)| p.as_path()).collect();
+        predict_decoded(predictor, decoded, &paths)
+    })
 }

@@ -7,6 +7,7 @@
 #[cfg(feature = "mimalloc")]
 pub mod allocator;
 pub mod bench;
+pub mod boxes;
 pub mod help;
 pub mod info;
 pub mod output;

@@ -9,6 +9,7 @@ use std::io::{self, Write};
 
 use serde::Serialize;
 
+use crate::crop::PixelBox;
 use crate::predictor::{AngleOutputs, HeadOutputs, Prediction};
 use crate::Viewpoint;
 
@@ -42,6 +43,10 @@ impl From<Viewpoint> for Degrees {
 #[derive(Serialize)]
 struct JsonRecord<'a> {
     path: &'a str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    id: Option<&'a str>,
+    #[serde(rename = "box", skip_serializing_if = "Option::is_none")]
+    bbox: Option<[f64; 4]>,
     #[serde(flatten)]
     viewpoint: Degrees,
     raw: Degrees,
@@ -56,34 +61,52 @@ pub struct RecordWriter<W: Write> {
     format: Format,
     with_head: bool,
     style_dim: usize,
+    boxes: bool,
+}
+
+/// The box a record is about (`predict --boxes`), and its id when the box file gives one.
+#[derive(Debug, Clone, Copy)]
+pub struct BoxRef<'a> {
+    pub bbox: &'a PixelBox,
+    pub id: Option<&'a str>,
 }
 
 impl<W: Write> RecordWriter<W> {
-    /// `style_dim` is the model's style size: the number of CSV `style_*` columns; `header`
-    /// writes the CSV header (not when continuing an earlier output).
+    /// `style_dim` is the model's style size: the number of CSV `style_*` columns; `boxes`
+    /// adds the `id` and `box_*` columns; `header` writes the CSV header (not when continuing
+    /// an earlier output).
     pub fn new(
         mut out: W,
         format: Format,
-        with_head: bool,
-        style_dim: usize,
+        (with_head, style_dim): (bool, usize),
+        boxes: bool,
         header: bool,
     ) -> io::Result<Self> {
         if format == Format::Csv && header {
-            writeln!(out, "{}", csv_header(with_head, style_dim).join(","))?;
+            writeln!(out, "{}", csv_header(with_head, style_dim, boxes).join(","))?;
         }
         Ok(Self {
             out,
             format,
             with_head,
             style_dim,
+            boxes,
         })
     }
 
-    pub fn write(&mut self, path: &str, prediction: &Prediction) -> io::Result<()> {
+    /// One record; `bbox` is given when the writer was made for boxes.
+    pub fn write(
+        &mut self,
+        path: &str,
+        prediction: &Prediction,
+        bbox: Option<BoxRef>,
+    ) -> io::Result<()> {
         match self.format {
             Format::Jsonl => {
                 let record = JsonRecord {
                     path,
+                    id: bbox.and_then(|b| b.id),
+                    bbox: bbox.map(|b| [b.bbox.x0, b.bbox.y0, b.bbox.x1, b.bbox.y1]),
                     viewpoint: prediction.viewpoint().into(),
                     raw: prediction.raw.into(),
                     head: self.with_head.then_some(&prediction.head),
@@ -104,6 +127,14 @@ impl<W: Write> RecordWriter<W> {
                     ));
                 }
                 let mut row = vec![csv_field(path).into_owned()];
+                if self.boxes {
+                    let b = bbox.ok_or_else(|| {
+                        io::Error::new(io::ErrorKind::InvalidData, "a record without its box")
+                    })?;
+                    row.push(csv_field(b.id.unwrap_or("")).into_owned());
+                    let c = b.bbox;
+                    row.extend([c.x0, c.y0, c.x1, c.y1].map(|v| v.to_string()));
+                }
                 let angles = prediction
                     .viewpoint()
                     .to_deg()
@@ -135,11 +166,15 @@ fn angle_values(angle: &AngleOutputs) -> impl Iterator<Item = f32> + '_ {
     angle.log_ccss.iter().chain(&angle.sign_logits).copied()
 }
 
-/// The CSV columns: `path`, the viewpoint, `raw_*`, and with head outputs `score`,
-/// `style_0..`, and per angle `{angle}_log_ccss_{0,1}`, `{angle}_sign_logit_{0..3}`.
-pub fn csv_header(with_head: bool, style_dim: usize) -> Vec<String> {
+/// The CSV columns: `path`, with boxes `id` and `box_{x0,y0,x1,y1}`, the viewpoint, `raw_*`,
+/// and with head outputs `score`, `style_0..`, and per angle `{angle}_log_ccss_{0,1}`,
+/// `{angle}_sign_logit_{0..3}`.
+pub fn csv_header(with_head: bool, style_dim: usize, boxes: bool) -> Vec<String> {
     let angles = ["azimuth", "elevation", "tilt"];
     let mut header = vec!["path".to_string()];
+    if boxes {
+        header.extend(["id", "box_x0", "box_y0", "box_x1", "box_y1"].map(String::from));
+    }
     header.extend(angles.map(|a| format!("{a}_deg")));
     header.extend(angles.map(|a| format!("raw_{a}_deg")));
     if with_head {
@@ -185,9 +220,9 @@ mod tests {
     }
 
     fn lines(format: Format, with_head: bool, records: &[(&str, Prediction)]) -> Vec<String> {
-        let mut w = RecordWriter::new(Vec::new(), format, with_head, 3, true).unwrap();
+        let mut w = RecordWriter::new(Vec::new(), format, (with_head, 3), false, true).unwrap();
         for (path, p) in records {
-            w.write(path, p).unwrap();
+            w.write(path, p, None).unwrap();
         }
         String::from_utf8(w.into_inner())
             .unwrap()

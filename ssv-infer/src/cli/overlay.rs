@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 use image::{DynamicImage, Rgb, RgbImage};
 use ssv_core::rotation::rotation_matrix;
 
+use crate::crop::PixelBox;
 use crate::inputs::Input;
 use crate::preprocess::to_rgb8_over_black;
 use crate::Viewpoint;
@@ -33,6 +34,33 @@ pub fn draw_axes(image: &DynamicImage, viewpoint: &Viewpoint) -> RgbImage {
     let (w, h) = canvas.dimensions();
     let side = f64::from(w.min(h));
     let centre = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+    draw_axes_at(&mut canvas, viewpoint, centre, side);
+    canvas
+}
+
+/// The whole image with the object's box outlined (white) and the axes drawn at its centre,
+/// sized to it (`predict --boxes`).
+pub fn draw_box_axes(image: &DynamicImage, viewpoint: &Viewpoint, bbox: &PixelBox) -> RgbImage {
+    let mut canvas = to_rgb8_over_black(image);
+    let side = (bbox.x1 - bbox.x0).max(bbox.y1 - bbox.y0);
+    let radius = (side / 150.0).max(1.0);
+    let corners = [
+        (bbox.x0, bbox.y0),
+        (bbox.x1, bbox.y0),
+        (bbox.x1, bbox.y1),
+        (bbox.x0, bbox.y1),
+    ];
+    for k in 0..4 {
+        let white = Rgb([255, 255, 255]);
+        draw_segment(&mut canvas, corners[k], corners[(k + 1) % 4], radius, white);
+    }
+    let centre = ((bbox.x0 + bbox.x1) / 2.0, (bbox.y0 + bbox.y1) / 2.0);
+    draw_axes_at(&mut canvas, viewpoint, centre, side);
+    canvas
+}
+
+/// The three axes from `centre`, each `0.4 side` long, the farthest first.
+fn draw_axes_at(canvas: &mut RgbImage, viewpoint: &Viewpoint, centre: (f64, f64), side: f64) {
     let length = 0.4 * side;
     let radius = (side / 100.0).max(1.0);
     let axes = axes(viewpoint);
@@ -43,9 +71,8 @@ pub fn draw_axes(image: &DynamicImage, viewpoint: &Viewpoint) -> RgbImage {
             centre.0 + length * axes[k][0],
             centre.1 + length * axes[k][1],
         );
-        draw_segment(&mut canvas, centre, end, radius, AXIS_COLOURS[k]);
+        draw_segment(canvas, centre, end, radius, AXIS_COLOURS[k]);
     }
-    canvas
 }
 
 /// Draws the axes on `image` and writes it to `path` as PNG, creating its folder.
