@@ -51,26 +51,44 @@ pub fn recorded_paths(file: &Path) -> Result<Recorded, String> {
     };
     let csv = text.starts_with("path,");
     let complete = text.is_empty() || text.ends_with('\n');
-    let lines: Vec<&str> = text.lines().collect();
+    let last_line = text.lines().count();
     let mut recorded = Recorded {
         csv,
         needs_newline: !complete,
         ..Recorded::default()
     };
-    for (i, line) in lines.iter().enumerate().skip(usize::from(csv)) {
-        let cut = i + 1 == lines.len() && !complete;
-        let path = match csv {
-            true if cut => None,
-            true => first_csv_field(line),
-            false => serde_json::from_str::<serde_json::Value>(line)
-                .ok()
-                .and_then(|v| v.get("path")?.as_str().map(str::to_string)),
-        };
+    if csv {
+        let mut reader = csv::ReaderBuilder::new()
+            .flexible(true)
+            .from_reader(text.as_bytes());
+        for record in reader.records() {
+            let (line, path) = match record {
+                Ok(r) => (
+                    r.position().map_or(0, |p| p.line() as usize),
+                    r.get(0).filter(|p| !p.is_empty()).map(str::to_string),
+                ),
+                Err(e) => (e.position().map_or(0, |p| p.line() as usize), None),
+            };
+            match path {
+                // Any CSV row without its newline may have lost fields.
+                _ if line == last_line && !complete => recorded.cut_short = true,
+                Some(path) => {
+                    recorded.paths.insert(path);
+                }
+                None => recorded.ignored_lines.push(line),
+            }
+        }
+        return Ok(recorded);
+    }
+    for (i, line) in text.lines().enumerate() {
+        let path = serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|v| v.get("path")?.as_str().map(str::to_string));
         match path {
             Some(path) => {
                 recorded.paths.insert(path);
             }
-            None if cut => recorded.cut_short = true,
+            None if i + 1 == last_line && !complete => recorded.cut_short = true,
             None if line.trim().is_empty() => {}
             None => recorded.ignored_lines.push(i + 1),
         }
@@ -91,26 +109,6 @@ pub struct Recorded {
     pub needs_newline: bool,
     /// Lines (from 1) that are no record of `predict`.
     pub ignored_lines: Vec<usize>,
-}
-
-/// The first field of an RFC 4180 CSV row.
-fn first_csv_field(line: &str) -> Option<String> {
-    let Some(rest) = line.strip_prefix('"') else {
-        return line.split(',').next().map(str::to_string);
-    };
-    let mut field = String::new();
-    let mut chars = rest.chars().peekable();
-    while let Some(c) = chars.next() {
-        match c {
-            '"' if chars.peek() == Some(&'"') => {
-                field.push('"');
-                chars.next();
-            }
-            '"' => return Some(field),
-            c => field.push(c),
-        }
-    }
-    None
 }
 
 #[cfg(test)]
