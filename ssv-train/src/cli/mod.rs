@@ -166,6 +166,18 @@ pub fn progress_bar(steps: Option<u64>) -> ProgressBar {
     bar
 }
 
+/// The optimiser's batch and step size (`train`, `supervise`); each subcommand has its own
+/// default for what is not given.
+#[derive(Args)]
+pub struct OptimArgs {
+    /// Images per batch [default: train: the recipe's; supervise: 16]
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Adam's learning rate [default: train: the recipe's; supervise: 5e-4]
+    #[arg(long)]
+    pub lr: Option<f64>,
+}
+
 /// How long a run trains: `--steps`, `--minutes` or both (whichever ends first).
 #[derive(Args)]
 pub struct BudgetArgs {

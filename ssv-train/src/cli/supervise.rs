@@ -10,7 +10,7 @@ use ssv_train::supervised::{self, Budget, LabeledImages, SupervisedConfig};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use super::{progress_bar, BudgetArgs, NetArgs};
+use super::{progress_bar, BudgetArgs, NetArgs, OptimArgs};
 
 /// Train V directly on a labeled folder (the reproduction's supervised upper bound)
 #[derive(Args)]
@@ -28,12 +28,8 @@ pub struct SuperviseArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub budget: BudgetArgs,
-    /// Labeled images per batch
-    #[arg(long, default_value_t = 16)]
-    pub batch_size: usize,
-    /// Adam's learning rate
-    #[arg(long, default_value_t = 5e-4)]
-    pub lr: f64,
+    #[command(flatten)]
+    pub optim: OptimArgs,
     /// Seeds the weights and the order of the images
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -47,21 +43,21 @@ impl SuperviseArgs {
             net,
             out,
             budget: BudgetArgs { steps, minutes },
-            batch_size,
-            lr,
+            optim: OptimArgs { batch_size, lr },
             seed,
         } = self;
+        let defaults = SupervisedConfig::default();
         supervise(
             &labeled,
             &net.model()?,
             &out,
             SupervisedConfig {
-                batch_size,
+                batch_size: batch_size.unwrap_or(defaults.batch_size),
                 seed,
                 budget: Budget { steps, minutes },
                 adam: AdamConfig {
-                    lr,
-                    ..SupervisedConfig::default().adam
+                    lr: lr.unwrap_or(defaults.adam.lr),
+                    ..defaults.adam
                 },
             },
             &net.device.open()?,

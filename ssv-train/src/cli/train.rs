@@ -12,7 +12,7 @@ use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use super::{preset, BudgetArgs, DeviceArg};
+use super::{preset, BudgetArgs, DeviceArg, OptimArgs};
 
 /// Train V and S from a folder of unlabeled images
 #[derive(Args)]
@@ -34,12 +34,8 @@ pub struct TrainArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub budget: BudgetArgs,
-    /// Images per batch [default: the recipe's]
-    #[arg(long)]
-    pub batch_size: Option<usize>,
-    /// Adam's learning rate [default: the recipe's]
-    #[arg(long)]
-    pub lr: Option<f64>,
+    #[command(flatten)]
+    pub optim: OptimArgs,
     /// Seeds the weights, the order of the images and every sampled viewpoint and style
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -77,8 +73,7 @@ impl TrainArgs {
             device,
             out,
             budget: BudgetArgs { steps, minutes },
-            batch_size,
-            lr,
+            optim: OptimArgs { batch_size, lr },
             seed,
             checkpoint_every,
             keep,
