@@ -136,9 +136,9 @@ struct PredictArgs {
     paths: Vec<PathBuf>,
 }
 
-/// `--margin`'s default: about the border the synthetic training crops leave around a head
-/// (not yet measured on detector boxes).
-const DEFAULT_MARGIN: f64 = 0.25;
+/// `--margin`'s default: the best of a sweep of the bundled model on heads in larger scenes,
+/// cropped through their tight boxes (docs/usage.md, "The margin, measured").
+const DEFAULT_MARGIN: f64 = 0.125;
 
 #[derive(Args)]
 #[command(after_help = "Example:\n  ssv-infer info --model heads.safetensors --verbose")]

@@ -29,6 +29,7 @@ fn options(category: Category, n: usize, size: u32, seed: u64, out: &Path) -> Sy
         domain: Domain::A,
         n,
         size,
+        frame: 1.0,
         seed,
         out: out.to_path_buf(),
         threads: Some(1),
@@ -352,7 +353,11 @@ fn collections_are_deterministic_for_a_seed_and_any_thread_count() {
             folder_bytes(&dirs[1]),
             folder_bytes(&dirs[2]),
         );
-        assert_eq!(a.len(), 8, "6 images, labels.csv and factors.csv");
+        assert_eq!(
+            a.len(),
+            9,
+            "6 images, labels.csv, factors.csv and boxes.csv"
+        );
         assert!(
             a == b,
             "domain {domain}: 1 and 2 threads wrote different collections"

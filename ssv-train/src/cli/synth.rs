@@ -6,7 +6,8 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Render a labeled synthetic collection: DIR/images/*.png and DIR/labels.csv
+/// Render a labeled synthetic collection: DIR/images/*.png, DIR/labels.csv, and the objects'
+/// tight boxes in DIR/boxes.csv
 #[derive(Args)]
 #[command(after_help = "Example:\n  ssv-train synth --category head --n 20000 --out heads/train")]
 pub struct SynthArgs {
@@ -22,6 +23,10 @@ pub struct SynthArgs {
     /// Image side in pixels (at least 16)
     #[arg(long, default_value_t = 64)]
     pub size: u32,
+    /// How many times wider than a training crop each image is: above 1 renders scenes with
+    /// the object placed at random, to test `ssv-infer predict --boxes DIR/boxes.csv`
+    #[arg(long, default_value_t = 1.0)]
+    pub frame: f64,
     /// Seeds the objects, their viewpoints, lighting and backgrounds
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -40,6 +45,7 @@ impl SynthArgs {
             domain,
             n,
             size,
+            frame,
             seed,
             out,
             threads,
@@ -50,6 +56,7 @@ impl SynthArgs {
             domain,
             n,
             size,
+            frame,
             seed,
             out,
             threads,

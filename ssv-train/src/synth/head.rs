@@ -191,8 +191,15 @@ impl HeadStyle {
         shell.warped(|p| self.skull_warp(p))
     }
 
-    /// The head as a mesh in its canonical frame.
+    /// The head with its neck and shoulders as a mesh in its canonical frame.
     pub fn mesh(&self) -> Mesh {
+        let mut mesh = self.head();
+        mesh.extend(&self.neck_and_shoulders());
+        mesh
+    }
+
+    /// The head alone, without the neck and shoulders: what a detector's box holds.
+    pub fn head(&self) -> Mesh {
         let s = self.skull;
         let skin = Material::shiny(self.skin, 0.12, 12.0);
         let hair = Material::shiny(self.hair, 0.15, 8.0);
@@ -328,7 +335,12 @@ impl HeadStyle {
             |_| Material::matte([0.18, 0.05, 0.05]),
         ));
 
-        // Neck and shoulders.
+        mesh
+    }
+
+    fn neck_and_shoulders(&self) -> Mesh {
+        let none = nalgebra::Matrix3::identity();
+        let mut mesh = Mesh::new();
         mesh.extend(&cylinder_y(
             [0.45, 1.35],
             [0.0, 0.12],

@@ -88,6 +88,14 @@ background_ramp_x,background_ramp_y,crop_scale,shift_x,shift_y,object_luma,detai
 /// One row of `factors.csv` after its `file`, in the order of [`FACTORS_HEADER`].
 pub type Factors = [f64; 10];
 
+/// The file of the objects' tight boxes in pixels ([`render_in`]), in the collection's folder,
+/// in the form `ssv-infer predict --boxes` reads.
+pub const BOXES_FILE: &str = "boxes.csv";
+pub const BOXES_HEADER: &str = "path,x0,y0,x1,y1";
+
+/// The largest `--frame`.
+pub const MAX_FRAME: f64 = 8.0;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Category {
     Head,
@@ -403,6 +411,16 @@ impl Style {
         }
     }
 
+    /// The part of the object a detector's box holds: a head without its neck and shoulders
+    /// (which run out of the frame), a whole car.
+    pub fn boxed_mesh(&self) -> Mesh {
+        match &self.shape {
+            Shape::Head(h) => h.head(),
+            Shape::SmoothHead(h) => h.head(),
+            Shape::Car(c) => c.mesh(),
+        }
+    }
+
     /// The crop of this style seen from `viewpoint`.
     pub fn camera(&self, viewpoint: &Viewpoint) -> Camera {
         Camera::new(
@@ -448,16 +466,71 @@ pub fn sample_in(category: Category, domain: Domain, seed: u64, index: u64) -> (
 
 /// Renders `style`'s object seen from `viewpoint` into a `size x size` image.
 pub fn render(style: &Style, viewpoint: &Viewpoint, size: u32) -> RgbImage {
+    render_in(style, viewpoint, size, &Placement::CROP).0
+}
+
+/// Renders `style`'s object seen from `viewpoint` into a `size x size` scene placed as
+/// `placement` says, with the tight box `[x0, y0, x1, y1]` of its boxed part
+/// ([`Style::boxed_mesh`]) in the scene's pixels.
+pub fn render_in(
+    style: &Style,
+    viewpoint: &Viewpoint,
+    size: u32,
+    placement: &Placement,
+) -> (RgbImage, [f64; 4]) {
+    let mesh = style.mesh();
+    let camera = style
+        .camera(viewpoint)
+        .widened(placement.frame, placement.offset);
     let image = raster::render_mesh(
-        &style.mesh(),
-        &style.camera(viewpoint),
+        &mesh,
+        &camera,
         &style.lighting,
         &style.background,
         size,
         SUPERSAMPLE,
     );
-    style.sensor.apply(image)
+    let bounds = camera.bounds(&style.boxed_mesh(), size);
+    (style.sensor.apply(image), bounds)
 }
+
+/// Where the object's crop sits in a wider scene: the scene is `frame` times the crop's width,
+/// and the crop's centre is at `offset` (normalized scene coordinates, [-1, 1] across). Scenes
+/// stand for photographs in which a detector found the object: `predict --boxes` is measured on
+/// them (docs/synthetic-data.md, "Scenes and boxes").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Placement {
+    pub frame: f64,
+    pub offset: Vector2<f64>,
+}
+
+impl Placement {
+    /// The training crop itself.
+    pub const CROP: Placement = Placement {
+        frame: 1.0,
+        offset: Vector2::new(0.0, 0.0),
+    };
+
+    /// Image `index`'s place in a `frame`-times-wider scene of a collection with `seed`: the
+    /// crop's centre uniform over the positions that keep the whole crop in the scene. It is
+    /// drawn from its own ChaCha8 stream, so a scene shows the same object and viewpoint as
+    /// the crop of the same seed and index.
+    pub fn sample(frame: f64, seed: u64, index: u64) -> Self {
+        if frame <= 1.0 {
+            return Self::CROP;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ PLACEMENT_SEED);
+        rng.set_stream(index);
+        let reach = 1.0 - 1.0 / frame;
+        let mut draw = || rng.random_range(-reach..=reach);
+        let offset = Vector2::new(draw(), draw());
+        Self { frame, offset }
+    }
+}
+
+/// Mixed into a collection's seed for the placements' streams, to keep them apart from the
+/// objects' own.
+const PLACEMENT_SEED: u64 = 0x5ce9_e5ce_9e5c_e9e5;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SynthError {
@@ -501,6 +574,9 @@ pub struct SynthOptions {
     pub n: usize,
     /// Image side in pixels.
     pub size: u32,
+    /// How many times wider than the training crop each image's frame is: 1 renders the crops
+    /// V trains on; more renders scenes with the object somewhere in them ([`Placement`]).
+    pub frame: f64,
     pub seed: u64,
     /// The collection's folder: `images/00000.png ...` and `labels.csv` go in it.
     pub out: PathBuf,
@@ -552,6 +628,12 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     if options.threads == Some(0) {
         return Err(SynthError::Options("--threads must be at least 1".into()));
     }
+    if !(1.0..=MAX_FRAME).contains(&options.frame) {
+        return Err(SynthError::Options(format!(
+            "--frame must be from 1 to {MAX_FRAME}, got {}",
+            options.frame
+        )));
+    }
     let out = &options.out;
     let labels = out.join(LABELS_FILE);
     if labels.exists() {
@@ -592,24 +674,44 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     }
     let pool = pool.build()?;
     let (category, domain) = (options.category, options.domain);
-    let (n, size, seed) = (options.n, options.size, options.seed);
-    let rows: Vec<(Label, Factors)> = pool.install(|| {
+    let (n, size, seed, frame) = (options.n, options.size, options.seed, options.frame);
+    let rendered: Vec<(Label, Factors, [f64; 4])> = pool.install(|| {
         (0..n)
             .into_par_iter()
             .map(|i| {
                 let (viewpoint, style) = sample_in(category, domain, seed, i as u64);
+                let placement = Placement::sample(frame, seed, i as u64);
                 let file = image_file(i, n);
                 let path = out.join(&file);
-                render(&style, &viewpoint, size)
+                let (image, bounds) = render_in(&style, &viewpoint, size, &placement);
+                image
                     .save_with_format(&path, image::ImageFormat::Png)
                     .map_err(|source| SynthError::Image { path, source })?;
                 bar.inc(1);
-                Ok((Label { file, viewpoint }, style.factors()))
+                Ok((Label { file, viewpoint }, style.factors(), bounds))
             })
             .collect::<Result<_, SynthError>>()
     })?;
     bar.finish_and_clear();
-    let (rows, factors): (Vec<Label>, Vec<Factors>) = rows.into_iter().unzip();
+    let (mut rows, mut factors, mut boxes) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
+    for (row, values, bounds) in rendered {
+        rows.push(row);
+        factors.push(values);
+        boxes.push(bounds);
+    }
+
+    let mut text = String::with_capacity(64 * (n + 1));
+    text.push_str(BOXES_HEADER);
+    text.push('\n');
+    for (row, [x0, y0, x1, y1]) in rows.iter().zip(&boxes) {
+        text.push_str(&format!("{},{x0:.2},{y0:.2},{x1:.2},{y1:.2}\n", row.file));
+    }
+    let boxes_file = out.join(BOXES_FILE);
+    write_atomic(&boxes_file, text.as_bytes()).map_err(io_error(&boxes_file))?;
 
     let mut text = String::with_capacity(96 * (n + 1));
     text.push_str(FACTORS_HEADER);

@@ -66,6 +66,37 @@ impl Camera {
         }
     }
 
+    /// The same view in a frame `frame` times wider, its centre moved to `offset` (normalized
+    /// coordinates of the wider frame): every point lands at `q / frame + offset`, where `q` is
+    /// where it lands in this frame. The pinhole keeps its place in canonical units, so the
+    /// perspective is unchanged.
+    pub fn widened(self, frame: f64, offset: Vector2<f64>) -> Self {
+        Self {
+            half_extent: self.half_extent * frame,
+            shift: self.shift / frame + offset,
+            distance: self.distance.map(|d| d / frame),
+            ..self
+        }
+    }
+
+    /// The tightest box `[x0, y0, x1, y1]`, in continuous pixels of a `size`-pixel image, around
+    /// everything of `mesh` in view: the box of its projected vertices, since every triangle
+    /// lies inside the hull of its corners.
+    pub fn bounds(&self, mesh: &Mesh, size: u32) -> [f64; 4] {
+        mesh.vertices.iter().fold(
+            [
+                f64::INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::NEG_INFINITY,
+            ],
+            |[x0, y0, x1, y1], v| {
+                let (x, y) = self.pixel(&v.position, size);
+                [x0.min(x), y0.min(y), x1.max(x), y1.max(y)]
+            },
+        )
+    }
+
     /// The continuous pixel position `(column, row)` of `p` in a `size`-pixel image (pixel
     /// `(i, j)` covers `[i, i + 1) x [j, j + 1)`).
     pub fn pixel(&self, p: &Vec3, size: u32) -> (f64, f64) {

@@ -318,8 +318,15 @@ impl SmoothHeadStyle {
         skin
     }
 
-    /// The head as a mesh in its canonical frame.
+    /// The head with its neck and shoulders as a mesh in its canonical frame.
     pub fn mesh(&self) -> Mesh {
+        let mut mesh = self.head();
+        mesh.extend(&self.neck_and_shoulders());
+        mesh
+    }
+
+    /// The head alone, without the neck and shoulders: what a detector's box holds.
+    pub fn head(&self) -> Mesh {
         // Columns past the half-way mark use negative angles, so that mirrored columns get
         // exactly mirrored coordinates (sin(-x) == -sin(x) in floating point).
         let phi = |c: u32| {
@@ -378,9 +385,14 @@ impl SmoothHeadStyle {
         if let Some(hat) = &self.hat {
             mesh.extend(&self.hat(hat));
         }
-        // Neck and shoulders.
+        mesh
+    }
+
+    fn neck_and_shoulders(&self) -> Mesh {
+        let none = nalgebra::Matrix3::identity();
+        let mut mesh = Mesh::new();
         mesh.extend(&cylinder_y(
-            [0.5 * s.y, 1.4],
+            [0.5 * self.semi_axes.y, 1.4],
             [0.0, 0.10],
             [0.30, 0.32],
             20,
