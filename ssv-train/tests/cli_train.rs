@@ -485,6 +485,9 @@ fn presets_and_bench() {
     }
     assert_eq!(table["paper-car"]["style_dim"], 200);
     assert!((table["official"]["v_gmacs"].as_f64().unwrap() - 20.88).abs() < 0.01);
+    // The count `ssv-infer info` gives for the bundled mini-16 model's V.
+    assert_eq!(table["mini-16"]["v_parameters"], 732_019);
+    assert!(table["mini-16"]["s_parameters"].as_u64().unwrap() > 0);
 
     let out = ssv_train(&[
         "bench",
