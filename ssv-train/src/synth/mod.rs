@@ -404,20 +404,23 @@ impl Style {
 
     /// The object as a triangle mesh in its canonical frame.
     pub fn mesh(&self) -> Mesh {
-        match &self.shape {
-            Shape::Head(h) => h.mesh(),
-            Shape::SmoothHead(h) => h.mesh(),
-            Shape::Car(c) => c.mesh(),
-        }
+        let (mut mesh, rest) = self.parts();
+        mesh.extend(&rest);
+        mesh
     }
 
     /// The part of the object a detector's box holds: a head without its neck and shoulders
     /// (which run out of the frame), a whole car.
     pub fn boxed_mesh(&self) -> Mesh {
+        self.parts().0
+    }
+
+    /// The object's mesh in two parts: the boxed part ([`Style::boxed_mesh`]) and the rest.
+    fn parts(&self) -> (Mesh, Mesh) {
         match &self.shape {
-            Shape::Head(h) => h.head(),
-            Shape::SmoothHead(h) => h.head(),
-            Shape::Car(c) => c.mesh(),
+            Shape::Head(h) => (h.head(), h.neck_and_shoulders()),
+            Shape::SmoothHead(h) => (h.head(), h.neck_and_shoulders()),
+            Shape::Car(c) => (c.mesh(), Mesh::new()),
         }
     }
 
@@ -478,10 +481,13 @@ pub fn render_in(
     size: u32,
     placement: &Placement,
 ) -> (RgbImage, [f64; 4]) {
-    let mesh = style.mesh();
     let camera = style
         .camera(viewpoint)
         .widened(placement.frame, placement.offset);
+    // One build of the mesh: the box is the boxed part's, the render the whole object's.
+    let (mut mesh, rest) = style.parts();
+    let bounds = camera.bounds(&mesh, size);
+    mesh.extend(&rest);
     let image = raster::render_mesh(
         &mesh,
         &camera,
@@ -490,7 +496,6 @@ pub fn render_in(
         size,
         SUPERSAMPLE,
     );
-    let bounds = camera.bounds(&style.boxed_mesh(), size);
     (style.sensor.apply(image), bounds)
 }
 
@@ -693,21 +698,10 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
             .collect::<Result<_, SynthError>>()
     })?;
     bar.finish_and_clear();
-    let (mut rows, mut factors, mut boxes) = (
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-    );
-    for (row, values, bounds) in rendered {
-        rows.push(row);
-        factors.push(values);
-        boxes.push(bounds);
-    }
-
     let mut text = String::with_capacity(64 * (n + 1));
     text.push_str(BOXES_HEADER);
     text.push('\n');
-    for (row, [x0, y0, x1, y1]) in rows.iter().zip(&boxes) {
+    for (row, _, [x0, y0, x1, y1]) in &rendered {
         text.push_str(&format!("{},{x0:.2},{y0:.2},{x1:.2},{y1:.2}\n", row.file));
     }
     let boxes_file = out.join(BOXES_FILE);
@@ -716,7 +710,7 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     let mut text = String::with_capacity(96 * (n + 1));
     text.push_str(FACTORS_HEADER);
     text.push('\n');
-    for (row, values) in rows.iter().zip(&factors) {
+    for (row, values, _) in &rendered {
         text.push_str(&row.file);
         for v in values {
             text.push_str(&format!(",{v}"));
@@ -729,7 +723,7 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
     let mut text = String::with_capacity(64 * (n + 1));
     text.push_str(LABELS_HEADER);
     text.push('\n');
-    for row in &rows {
+    for (row, _, _) in &rendered {
         let [a, e, t] = row.viewpoint.to_deg();
         text.push_str(&format!("{},{a},{e},{t}\n", row.file));
     }

@@ -318,13 +318,6 @@ impl SmoothHeadStyle {
         skin
     }
 
-    /// The head with its neck and shoulders as a mesh in its canonical frame.
-    pub fn mesh(&self) -> Mesh {
-        let mut mesh = self.head();
-        mesh.extend(&self.neck_and_shoulders());
-        mesh
-    }
-
     /// The head alone, without the neck and shoulders: what a detector's box holds.
     pub fn head(&self) -> Mesh {
         // Columns past the half-way mark use negative angles, so that mirrored columns get
@@ -388,7 +381,8 @@ impl SmoothHeadStyle {
         mesh
     }
 
-    fn neck_and_shoulders(&self) -> Mesh {
+    /// The neck and shoulders, which run out of the frame below the head.
+    pub fn neck_and_shoulders(&self) -> Mesh {
         let none = nalgebra::Matrix3::identity();
         let mut mesh = Mesh::new();
         mesh.extend(&cylinder_y(
