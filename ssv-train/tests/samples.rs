@@ -88,3 +88,23 @@ fn kid_features_of_s_hold_no_graph() {
     assert_eq!((of_s.dim(0).unwrap(), resolution), (60, 32));
     assert!(!of_s.track_op(), "the features keep S's graph");
 }
+
+/// A refinable model (the run's networks without the optimiser state, as `strip` writes)
+/// draws exactly the images of the run checkpoint it came from.
+#[test]
+fn a_refinable_model_samples_as_its_run_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = run_checkpoint(dir.path());
+    let checkpoint = ssv_core::Checkpoint::load(&model, &CPU).unwrap();
+    let stripped = ssv_train::refinable::refinable_model(&checkpoint).unwrap();
+    let refinable = dir.path().join("refinable.safetensors");
+    stripped.save(&refinable).unwrap();
+    let (from_run, from_model) = (dir.path().join("run"), dir.path().join("model"));
+    write_samples(&model, 9, 2, &from_run, &CPU).unwrap();
+    let report = write_samples(&refinable, 9, 2, &from_model, &CPU).unwrap();
+    assert_eq!(report.step, 0);
+    for file in ["labels.csv", "images/00000.png", "images/00008.png"] {
+        let read = |d: &Path| std::fs::read(d.join(file)).unwrap();
+        assert_eq!(read(&from_run), read(&from_model), "{file}");
+    }
+}

@@ -27,6 +27,7 @@ fn options(category: Category, n: usize, size: u32, seed: u64, out: &Path) -> Sy
     SynthOptions {
         category,
         domain: Domain::A,
+        as_in_a: Vec::new(),
         n,
         size,
         frame: 1.0,

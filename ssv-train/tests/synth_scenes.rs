@@ -12,6 +12,7 @@ fn options(n: usize, size: u32, frame: f64, out: &std::path::Path) -> SynthOptio
     SynthOptions {
         category: Category::Head,
         domain: Domain::A,
+        as_in_a: Vec::new(),
         n,
         size,
         frame,

@@ -14,7 +14,8 @@ use super::DeviceArg;
     after_help = "Example:\n  ssv-train sample --model run/ckpt-2000.safetensors --n 100 --out samples/"
 )]
 pub struct SampleArgs {
-    /// A run checkpoint (ckpt-STEP.safetensors of a training run)
+    /// A run checkpoint (ckpt-STEP.safetensors of a training run) or a refinable model
+    /// (`ssv-train strip`)
     #[arg(long, value_name = "CKPT.safetensors")]
     pub model: PathBuf,
     /// Number of images

@@ -17,6 +17,10 @@ pub struct SynthArgs {
     /// a (the default) or b: another head renderer, a second domain (docs/synthetic-data.md)
     #[arg(long, default_value = "a")]
     pub domain: ssv_train::synth::Domain,
+    /// With --domain b: B's differences from A to take back from A, to find which one a
+    /// method fails on: head, light, background, framing, sensor (comma-separated)
+    #[arg(long, value_delimiter = ',')]
+    pub as_in_a: Vec<ssv_train::synth::Difference>,
     /// Number of images
     #[arg(long)]
     pub n: usize,
@@ -43,6 +47,7 @@ impl SynthArgs {
         let Self {
             category,
             domain,
+            as_in_a,
             n,
             size,
             frame,
@@ -54,6 +59,7 @@ impl SynthArgs {
         let options = ssv_train::synth::SynthOptions {
             category,
             domain,
+            as_in_a,
             n,
             size,
             frame,

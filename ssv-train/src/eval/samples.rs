@@ -21,7 +21,7 @@ use crate::error::{Result, TrainError};
 use crate::labeled::LABELS_FILE;
 use crate::sampling::Synthetic;
 use crate::synth::{image_file, LABELS_HEADER};
-use crate::trainer::saved_config;
+use crate::trainer::{saved_config, TrainState};
 use crate::{visuals, Trainer};
 
 /// Images rendered per forward pass of S.
@@ -36,8 +36,9 @@ pub struct SamplesReport {
     pub labels: PathBuf,
 }
 
-/// The trainer of the run checkpoint `model` (a `ckpt-STEP.safetensors`), with the training
-/// config it holds; a checkpoint without one (V alone, say) is an error naming the file.
+/// The trainer of the run checkpoint `model` (a `ckpt-STEP.safetensors`, or a refinable model
+/// that `ssv-train strip` wrote from one), with the training config it holds; a checkpoint
+/// without one (V alone, say) is an error naming the file.
 pub fn load_run(model: &Path, device: &Device) -> Result<Trainer> {
     let checkpoint = Checkpoint::load(model, device)?;
     let not_a_run = |reason: String| TrainError::Run {
@@ -53,7 +54,15 @@ pub fn load_run(model: &Path, device: &Device) -> Result<Trainer> {
                     .into(),
             )
         })?;
-    Trainer::resume(&checkpoint, config, device)
+    if TrainState::of(&checkpoint)?.is_some() {
+        return Trainer::resume(&checkpoint, config, device);
+    }
+    // A refinable model has the networks without the optimiser state: its step is 0.
+    let mut trainer = Trainer::new(checkpoint.config.clone(), config, 0, device)?;
+    trainer
+        .init_from(&checkpoint)
+        .map_err(|e| not_a_run(e.to_string()))?;
+    Ok(trainer)
 }
 
 /// Renders `n` images of the moving-average S of the run checkpoint `model`, at viewpoints and

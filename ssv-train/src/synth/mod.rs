@@ -39,6 +39,7 @@
 //! ChaCha8 stream `i` of seed `s` ([`sample`]), so a collection does not depend on the number
 //! of threads, and image `i` does not depend on `n`.
 
+pub mod as_in_a;
 pub mod car;
 pub mod head;
 pub mod mesh;
@@ -61,6 +62,7 @@ use ssv_core::checkpoint::write_atomic;
 use ssv_core::Viewpoint;
 
 use crate::config::ViewpointRange;
+pub use as_in_a::Difference;
 use car::CarStyle;
 use head::HeadStyle;
 use mesh::{Mesh, Vec3};
@@ -467,6 +469,19 @@ pub fn sample_in(category: Category, domain: Domain, seed: u64, index: u64) -> (
     (viewpoint, style)
 }
 
+/// [`sample_in`], with `as_in_a`, B's differences from A that are taken back from A
+/// ([`Style::as_in_a`]); the viewpoint is the same.
+pub fn sample_mixed(
+    category: Category,
+    domain: Domain,
+    as_in_a: &[Difference],
+    seed: u64,
+    index: u64,
+) -> (Viewpoint, Style) {
+    let (viewpoint, style) = sample_in(category, domain, seed, index);
+    (viewpoint, style.as_in_a(as_in_a, seed, index))
+}
+
 /// Renders `style`'s object seen from `viewpoint` into a `size x size` image.
 pub fn render(style: &Style, viewpoint: &Viewpoint, size: u32) -> RgbImage {
     render_in(style, viewpoint, size, &Placement::CROP).0
@@ -575,6 +590,9 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
 pub struct SynthOptions {
     pub category: Category,
     pub domain: Domain,
+    /// Domain B's differences from A that this collection takes back from A (none: B as it
+    /// is); domain B only.
+    pub as_in_a: Vec<Difference>,
     /// Number of images.
     pub n: usize,
     /// Image side in pixels.
@@ -630,6 +648,11 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
             options.domain, options.category
         )));
     }
+    if !options.as_in_a.is_empty() && options.domain != Domain::B {
+        return Err(SynthError::Options(
+            "--as-in-a takes domain B's differences back from A: it needs --domain b".into(),
+        ));
+    }
     if options.threads == Some(0) {
         return Err(SynthError::Options("--threads must be at least 1".into()));
     }
@@ -678,13 +701,13 @@ pub fn write_collection(options: &SynthOptions) -> Result<SynthReport, SynthErro
         pool = pool.num_threads(t);
     }
     let pool = pool.build()?;
-    let (category, domain) = (options.category, options.domain);
+    let (category, domain, as_in_a) = (options.category, options.domain, &options.as_in_a);
     let (n, size, seed, frame) = (options.n, options.size, options.seed, options.frame);
     let rendered: Vec<(Label, Factors, [f64; 4])> = pool.install(|| {
         (0..n)
             .into_par_iter()
             .map(|i| {
-                let (viewpoint, style) = sample_in(category, domain, seed, i as u64);
+                let (viewpoint, style) = sample_mixed(category, domain, as_in_a, seed, i as u64);
                 let placement = Placement::sample(frame, seed, i as u64);
                 let file = image_file(i, n);
                 let path = out.join(&file);
