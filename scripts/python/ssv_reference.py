@@ -112,7 +112,12 @@ def s_shapes(s: dict, prefix: str = "s") -> dict[str, tuple[int, ...]]:
         conv(f"blocks2d.{i}.conv2", c, c, 3, 2)
         adain(f"blocks2d.{i}.adain2", c)
         in_c = c
-    conv("to_rgb", 3, in_c, 1, 2)
+    # With shading, S draws an albedo and a depth map, and its style's light shades them.
+    shading = s.get("shading", False)
+    conv("to_rgb", 4 if shading else 3, in_c, 1, 2)
+    if shading:
+        param("light.weight", 3, half)
+        param("light.bias", 3)
     return shapes
 
 

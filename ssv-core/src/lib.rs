@@ -17,7 +17,7 @@ pub mod synthesis;
 pub mod vpnet;
 
 pub use config::{ModelConfig, SConfig, VConfig};
-pub use synthesis::SynthesisNet;
+pub use synthesis::{Lit, SynthesisNet};
 pub use vpnet::{FoldedAngleHead, InferenceLayers, VOutput, ViewpointNet};
 pub mod calibration;
 pub mod checkpoint;

@@ -20,8 +20,8 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::config::SConfig;
 use crate::layers::{
-    bilinear, leaky_relu, norm, rotate, trilinear, AdaIn, ConvBeforeNorm, EqualConv2d, EqualConv3d,
-    EqualLinear,
+    bilinear, leaky_relu, norm, rotate, shading, trilinear, AdaIn, ConvBeforeNorm, EqualConv2d,
+    EqualConv3d, EqualLinear,
 };
 
 /// The mapping MLP shared by both style halves (its learning rate is 0.01x the rest: the
@@ -98,6 +98,17 @@ pub struct SynthesisNet {
     projection_slope: Tensor,
     blocks2d: Vec<StyledBlock<EqualConv2d>>,
     to_rgb: EqualConv2d,
+    /// With [`SConfig::shading`]: the 2D style's light, (x, y, ambient) ([`Self::light`]).
+    light: Option<EqualLinear>,
+}
+
+/// Which way S's own light falls ([`SConfig::shading`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lit {
+    /// As the style gives it.
+    AsStyled,
+    /// Mirrored (its x negated): the light of the mirror image, for S's flip consistency.
+    Mirrored,
 }
 
 impl SynthesisNet {
@@ -162,7 +173,11 @@ impl SynthesisNet {
             projection,
             projection_slope,
             blocks2d,
-            to_rgb: EqualConv2d::new(in_c, 3, 1, 0, vb.pp("to_rgb"))?,
+            to_rgb: EqualConv2d::new(in_c, config.output_channels(), 1, 0, vb.pp("to_rgb"))?,
+            light: config
+                .shading
+                .then(|| EqualLinear::new(half, 3, vb.pp("light")))
+                .transpose()?,
         })
     }
 
@@ -173,6 +188,12 @@ impl SynthesisNet {
     /// Renders images (B, 3, R, R) from rotations `rotation` (B, 3, 3) (see
     /// [`crate::rotation`]) and style codes `style` (B, 2 * style_half) = (z3, z2).
     pub fn forward(&self, rotation: &Tensor, style: &Tensor) -> Result<Tensor> {
+        self.forward_lit(rotation, style, Lit::AsStyled)
+    }
+
+    /// [`Self::forward`] with S's own light mirrored or not (no effect without
+    /// [`SConfig::shading`]).
+    pub fn forward_lit(&self, rotation: &Tensor, style: &Tensor, lit: Lit) -> Result<Tensor> {
         let (b, style_dim) = style.dims2()?;
         let half = self.config.style_half;
         if style_dim != 2 * half {
@@ -212,7 +233,34 @@ impl SynthesisNet {
             }
             xs = block.forward(&xs, &w2)?;
         }
-        xs.apply(&self.to_rgb)
+        let out = xs.apply(&self.to_rgb)?;
+        match &self.light {
+            None => Ok(out),
+            Some(light) => {
+                let (direction, ambient) = Self::light(light, &w2, lit)?;
+                shading::lambert(
+                    &out.narrow(1, 0, 3)?,
+                    &out.narrow(1, 3, 1)?,
+                    &direction,
+                    &ambient,
+                )
+            }
+        }
+    }
+
+    /// The light of mapped 2D styles `w2`: a direction (x, y, -1) towards the camera's side,
+    /// its x and y from the style, and the ambient share, a sigmoid of the third output.
+    fn light(light: &EqualLinear, w2: &Tensor, lit: Lit) -> Result<(Tensor, Tensor)> {
+        let raw = w2.apply(light)?;
+        let b = raw.dim(0)?;
+        let x = match lit {
+            Lit::AsStyled => raw.narrow(1, 0, 1)?,
+            Lit::Mirrored => raw.narrow(1, 0, 1)?.neg()?,
+        };
+        let towards_camera = Tensor::full(-1f32, (b, 1), raw.device())?.to_dtype(raw.dtype())?;
+        let direction = Tensor::cat(&[&x, &raw.narrow(1, 1, 1)?, &towards_camera], 1)?;
+        let ambient = candle_nn::ops::sigmoid(&raw.narrow(1, 2, 1)?)?;
+        Ok((direction, ambient))
     }
 }
 

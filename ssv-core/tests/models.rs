@@ -290,6 +290,52 @@ fn synthesis_renders_images_at_v_resolution_and_passes_gradients_to_the_rotation
     assert!(norm.is_finite() && norm > 0.0, "{norm}");
 }
 
+/// With `shading`, S's last layer draws albedo and depth, its light lives under `light.`, the
+/// gradient reaches the light, and the mirrored light gives another image; without it the
+/// light is not there and mirroring it changes nothing.
+#[test]
+fn a_shading_synthesis_net_lights_its_images_with_its_own_light() {
+    let mut cfg = ModelConfig::tiny();
+    let plain = random_checkpoint(&cfg, true);
+    cfg.s.as_mut().unwrap().shading = true;
+    let lit = random_checkpoint(&cfg, true);
+    assert!(!plain.tensors.contains_key("s.light.weight"));
+    assert_eq!(lit.tensors["s.light.weight"].dims(), [3, 8]);
+    assert_eq!(lit.tensors["s.to_rgb.weight"].dims()[0], 4);
+
+    let dev = Device::Cpu;
+    let rot = ssv_core::rotation::rotation_matrices(
+        &Tensor::new(&[[0.3f32, -0.2, 0.1], [1.0, 0.4, -0.5]], &dev).unwrap(),
+    )
+    .unwrap();
+    let style = uniform(&[2, cfg.v.style_dim], 9);
+    let s = plain.synthesis_net(prefix::S).unwrap();
+    let mirrored = s
+        .forward_lit(&rot, &style, ssv_core::Lit::Mirrored)
+        .unwrap();
+    assert_eq!(
+        max_abs_diff(&s.forward(&rot, &style).unwrap(), &mirrored),
+        0.0
+    );
+
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let s = SynthesisNet::new(cfg.s.as_ref().unwrap(), vb.pp(prefix::S)).unwrap();
+    let img = s.forward(&rot, &style).unwrap();
+    assert_eq!(img.dims(), [2, 3, 32, 32]);
+    let mirrored = s
+        .forward_lit(&rot, &style, ssv_core::Lit::Mirrored)
+        .unwrap();
+    assert!(max_abs_diff(&img, &mirrored) > 1e-3);
+    let grads = img.sqr().unwrap().mean_all().unwrap().backward().unwrap();
+    let light = varmap.data().lock().unwrap()["s.light.weight"].clone();
+    let g = grads
+        .get(light.as_tensor())
+        .expect("gradient reaches the light");
+    let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+    assert!(norm.is_finite() && norm > 0.0, "{norm}");
+}
+
 #[test]
 fn checkpoint_round_trips_with_config_and_calibration() {
     let cfg = ModelConfig::tiny();

@@ -167,7 +167,16 @@ fn viewpoint_net_f32_gradients_at_mini_16_match_f64() {
 
 #[test]
 fn synthesis_net_f32_gradients_at_mini_16_match_f64() {
-    let cfg = ModelConfig::mini_16();
+    synthesis_gradients_match(ModelConfig::mini_16());
+}
+
+/// The same with S lighting its own images (`mini-16-lit`): the shading's gradients too.
+#[test]
+fn shading_synthesis_net_f32_gradients_at_mini_16_lit_match_f64() {
+    synthesis_gradients_match(ModelConfig::mini_16_lit());
+}
+
+fn synthesis_gradients_match(cfg: ModelConfig) {
     let s_cfg = cfg.s.clone().unwrap();
     let pair = Pair::new(|vb| SynthesisNet::new(&s_cfg, vb).unwrap());
     let angles = Tensor::new(&[[0.7f64, -0.3, 0.2], [-1.1, 0.5, -0.4]], &CPU).unwrap();

@@ -56,9 +56,23 @@ pub struct SConfig {
     /// Channels of each styled 2D block, the first at the volume's resolution, each next one
     /// after a bilinear x2 upsampling.
     pub blocks2d: Vec<usize>,
+    /// S lights its images itself (docs/method.md, "Shading"): its last layer draws an albedo
+    /// and a depth map, and a light given by the 2D style shades them in the camera's frame,
+    /// so that a collection's lighting need not turn with the head.
+    #[serde(default)]
+    pub shading: bool,
 }
 
 impl SConfig {
+    /// Channels of S's last layer: RGB, and with [`Self::shading`] the depth map.
+    pub fn output_channels(&self) -> usize {
+        if self.shading {
+            4
+        } else {
+            3
+        }
+    }
+
     /// Side of the 3D feature volume that is rotated.
     pub fn volume_size(&self) -> usize {
         4 << (self.blocks3d.len() - 1)
@@ -100,7 +114,8 @@ impl SConfig {
             in_c = o;
         }
         let r = self.resolution() as u64;
-        macs + r * r * in_c * 3
+        let light = if self.shading { 3 * half } else { 0 };
+        macs + r * r * in_c * self.output_channels() as u64 + light
     }
 }
 
@@ -115,7 +130,7 @@ pub struct ModelConfig {
 }
 
 /// The named presets.
-pub const PRESETS: [&str; 8] = [
+pub const PRESETS: [&str; 9] = [
     "paper",
     "paper-car",
     "official",
@@ -123,6 +138,7 @@ pub const PRESETS: [&str; 8] = [
     "mini",
     "mini-16",
     "mini-16-wide",
+    "mini-16-lit",
     "tiny",
 ];
 
@@ -145,6 +161,7 @@ impl ModelConfig {
             "mini" => Self::mini(),
             "mini-16" => Self::mini_16(),
             "mini-16-wide" => Self::mini_16_wide(),
+            "mini-16-lit" => Self::mini_16_lit(),
             "tiny" => Self::tiny(),
             _ => return None,
         })
@@ -171,6 +188,7 @@ impl ModelConfig {
                 post_rotation: vec![128, 128, 64, 64],
                 projection_channels: 1024,
                 blocks2d: vec![512, 512, 256, 128],
+                shading: false,
             }),
         }
     }
@@ -198,6 +216,7 @@ impl ModelConfig {
                 post_rotation: vec![32, 32, 16, 16],
                 projection_channels: 256,
                 blocks2d: vec![128, 64, 32],
+                shading: false,
             }),
         }
     }
@@ -224,6 +243,7 @@ impl ModelConfig {
                 post_rotation: vec![32, 16],
                 projection_channels: 128,
                 blocks2d: vec![64, 32, 16],
+                shading: false,
             }),
         }
     }
@@ -263,6 +283,18 @@ impl ModelConfig {
         }
     }
 
+    /// `mini-16` with S lighting its images itself ([`SConfig::shading`]), for collections
+    /// lit from varied directions.
+    pub fn mini_16_lit() -> Self {
+        let mini_16 = Self::mini_16();
+        let s = mini_16.s.expect("mini-16 has an S");
+        Self {
+            preset: "mini-16-lit".into(),
+            s: Some(SConfig { shading: true, ..s }),
+            ..mini_16
+        }
+    }
+
     /// For tests: 32 px, a handful of channels, an 8^3 volume; trains in seconds.
     pub fn tiny() -> Self {
         Self {
@@ -283,6 +315,7 @@ impl ModelConfig {
                 post_rotation: vec![8, 8],
                 projection_channels: 32,
                 blocks2d: vec![16, 8, 8],
+                shading: false,
             }),
         }
     }

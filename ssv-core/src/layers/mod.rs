@@ -9,6 +9,7 @@ pub mod conv3d;
 pub mod linear;
 pub mod norm;
 pub mod rotate;
+pub mod shading;
 pub mod trilinear;
 
 /// Leaky ReLU with slope 0.2, the activation of both networks (defined in

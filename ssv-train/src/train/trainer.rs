@@ -15,7 +15,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use ssv_core::checkpoint::{prefix, Checkpoint};
 use ssv_core::rotation::rotation_matrices_from_cos_sin;
-use ssv_core::{ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
+use ssv_core::{Lit, ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
 
 use crate::augment;
 use crate::config::{AdversarialLoss, TrainConfig};
@@ -542,7 +542,10 @@ impl Trainer {
                 synth.styles.narrow(0, 0, group)?,
             )?;
             let mirrored = plain.mirrored_views()?;
-            let flipped_view = self.s.forward(&mirrored.rotations, &mirrored.styles)?;
+            // The mirror image is lit from the mirrored side: S's own light, if it has one, too.
+            let flipped_view =
+                self.s
+                    .forward_lit(&mirrored.rotations, &mirrored.styles, Lit::Mirrored)?;
             let fc = losses::l_fc(&flipped_view, &images.narrow(0, 0, group)?)?;
             totals.add("L_fc", &fc, w.s_flip)?;
         }
