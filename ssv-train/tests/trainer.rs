@@ -545,3 +545,30 @@ fn the_averaged_lesson_is_the_live_one_exactly_when_the_average_is_s() {
     assert_eq!(average[0], live[0]);
     assert!(average[1..].iter().zip(&live[1..]).all(|(a, b)| a != b));
 }
+
+/// An S that lights its own images (`SConfig::shading`) trains with finite losses, and its
+/// light goes through the checkpoint: a resumed run repeats the uninterrupted one exactly.
+#[test]
+fn a_shading_synthesis_net_trains_and_resumes_exactly() {
+    let mut model = ModelConfig::tiny();
+    model.s.as_mut().unwrap().shading = true;
+    let mut straight = Trainer::new(model.clone(), config(), 4, &CPU).unwrap();
+    let expected = run(&mut straight, 0..4);
+    for l in &expected {
+        assert!(l.loss_v.is_finite() && l.loss_s.is_finite(), "{l:?}");
+        assert!(l.terms["L_fc"] > 0.0);
+    }
+    let plain = run(
+        &mut Trainer::new(ModelConfig::tiny(), config(), 4, &CPU).unwrap(),
+        0..1,
+    );
+    assert_ne!(plain[0], expected[0], "the shading changes the images");
+
+    let mut first = Trainer::new(model, config(), 4, &CPU).unwrap();
+    run(&mut first, 0..2);
+    let bytes = first.checkpoint().unwrap().to_bytes().unwrap();
+    let ckpt = Checkpoint::from_bytes(&bytes, Path::new("mem.safetensors"), &CPU).unwrap();
+    assert!(ckpt.tensors.contains_key("s.light.weight"));
+    let mut resumed = Trainer::resume(&ckpt, config(), &CPU).unwrap();
+    assert_eq!(run(&mut resumed, 2..4), expected[2..]);
+}
