@@ -3,7 +3,7 @@
 
 The issue-3 yardstick was measured in PyTorch on a V of another size; per-GMAC speed depends on
 the layer shapes, so this script builds *our* V and S (`ssv-core/src/vpnet.rs`, `synthesis.rs`; the `small`,
-`mini` and `paper` presets) in PyTorch and times the bench's parts, so that both can be measured side by side on
+`mini`, `mini-16` and `paper` presets) in PyTorch and times the bench's parts, so that both can be measured side by side on
 the same machine in the same minutes:
 
 - `v_forward_backward`: V forward on the real batch, style MSE + viewpoint heads + mean score,
@@ -11,7 +11,17 @@ the same machine in the same minutes:
 - `gradient_penalty`: V forward on the interpolates, `autograd.grad(create_graph=True)`, the
   penalty, its backward (the double backward), Adam;
 - `s_forward_backward`: the synthesis network S (`ssv-core/src/synthesis.rs`) forward on random
-  rotations and styles, a mean-square loss, backward, Adam (mapping network at 0.01x lr).
+  rotations and styles, a mean-square loss, backward, Adam (mapping network at 0.01x lr);
+- `iteration`: the whole SSV iteration as `Trainer::step` runs it with the default config
+  (`ssv-train bench`'s `iteration`): the V step (S's images, the critic's scores with the
+  drift term and the gradient penalty, `L_sv`, `L_imc` through S and the random-conv perceptual
+  network, `L_sym` on the mirror images, one backward, Adam), then the S step (the triple
+  batch, V frozen, `L_adv`, `L_sv,pair`, `L_fc` on the mirrored views, Adam, the moving
+  average).
+
+It also counts the multiply-accumulates per image of V and S from the layers as they ran
+(forward hooks) and prints them beside our formulas (`ssv-train presets`), so a network that
+differs from ours shows.
 
 Usage: python3 scripts/torch_yardstick.py [--preset small] [--batch-size 8] [--repeats 5]
 [--threads 2] [--json] [--layers]. `--layers` instead times the forward, input gradient and
@@ -33,12 +43,14 @@ PRESETS = {
     # resolution, stem, blocks, final, head, style_dim (ssv-core/src/config.rs)
     "small": (64, 32, [32, 64, 128, 256], 256, 128, 64),
     "mini": (32, 16, [32, 64, 128], 128, 64, 32),
+    "mini-16": (32, 16, [32, 64, 128], 128, 64, 32),
     "paper": (128, 128, [256, 512, 512, 512, 512], 512, 256, 128),
 }
 S_PRESETS = {
     # style_half, mapping_layers, blocks3d, post_rotation, projection, blocks2d
     "small": (32, 4, [128, 64, 32], [32, 32, 16, 16], 256, [128, 64, 32]),
     "mini": (16, 4, [64, 32], [32, 16], 128, [64, 32, 16]),
+    "mini-16": (16, 4, [64, 32, 8], [8, 8], 128, [64, 32]),
     "paper": (64, 8, [512, 512, 256], [128, 128, 64, 64], 1024, [512, 512, 256, 128]),
 }
 
@@ -242,6 +254,152 @@ def timed(repeats, f):
     return {"median_s": times[len(times) // 2], "min_s": times[0]}
 
 
+# ---------------------------------------------------------------------------------------------
+# The whole iteration, as `Trainer::step` does it with `TrainConfig::default()` (the config
+# `ssv-train bench` times): the V step with every term, then the S step and S's moving average.
+
+# Signs (cos, sin) of the four sign classes; a mirror negates the azimuth and the tilt, which
+# swaps classes 0 <-> 1 and 2 <-> 3 (docs/method.md).
+CLASS_SIGNS = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+FLIP_CLASS = torch.tensor([1, 0, 3, 2])
+RANGES = [(-1.4, 1.4), (-1.2, 1.2), (-0.75, 0.75)]  # TrainConfig::default()'s sampling
+
+
+def sample(b, style_dim):
+    """Viewpoints in the default ranges, their targets and rotations, and uniform styles."""
+    angles = torch.stack([torch.empty(b).uniform_(lo, hi) for lo, hi in RANGES], 1)
+    cos, sin = angles.cos(), angles.sin()
+    ccss = torch.stack([cos.square(), sin.square()], 2)
+    cls = (cos < 0).long() * 2 + (sin < 0).long()
+    return rotations(cos, sin), ccss, cls, torch.rand(b, style_dim) * 2 - 1
+
+
+def rotations(cos, sin):
+    """R = R_az R_el R_ct from (B, 3) cosines and sines (docs/method.md)."""
+    ca, ce, ct = cos.unbind(1)
+    sa, se, st = sin.unbind(1)
+    one, zero = torch.ones_like(ca), torch.zeros_like(ca)
+    r_az = torch.stack([ca, zero, sa, zero, one, zero, -sa, zero, ca], 1).reshape(-1, 3, 3)
+    r_el = torch.stack([one, zero, zero, zero, ce, -se, zero, se, ce], 1).reshape(-1, 3, 3)
+    r_ct = torch.stack([ct, -st, zero, st, ct, zero, zero, zero, one], 1).reshape(-1, 3, 3)
+    return r_az @ r_el @ r_ct
+
+
+def viewpoint_loss(heads, ccss, cls):
+    loss = 0.0
+    for k, (log_ccss, sign_logits) in enumerate(heads):
+        loss = loss - (ccss[:, k] * log_ccss).sum(1).mean() + F.cross_entropy(sign_logits, cls[:, k])
+    return loss
+
+
+def cos_sin(heads):
+    cs = []
+    for log_ccss, sign_logits in heads:
+        signs = CLASS_SIGNS[sign_logits.argmax(1)]
+        cs.append((log_ccss * 0.5).exp() * signs)
+    cs = torch.stack(cs, 1)
+    return cs[..., 0], cs[..., 1]
+
+
+class RandomConv(nn.Module):
+    """The default perceptual network: [conv3x3 -> LReLU -> x0.5] with 32, 64, 128 channels,
+    each stage's output scaled to unit mean square (ssv-train/src/train/perceptual.rs)."""
+
+    def __init__(self, channels=(32, 64, 128)):
+        super().__init__()
+        cin, self.weights = 3, []
+        for c in channels:
+            self.weights.append(torch.randn(c, cin, 3, 3) * math.sqrt(2.0 / (cin * 9)))
+            cin = c
+
+    def forward(self, x):
+        feats = []
+        for w in self.weights:
+            x = F.leaky_relu(F.conv2d(x, w, padding=1), 0.2)
+            feats.append((x / (x.square().mean((1, 2, 3), keepdim=True) + 1e-8).sqrt()).flatten(1))
+            x = F.avg_pool2d(x, 2)
+        return torch.cat(feats, 1)
+
+
+def iteration_step(v, opt_v, s_net, s_frozen, s_ema, opt_s, phi, b, r):
+    """One SSV iteration with the default config (ssv-train/src/train/trainer.rs)."""
+    style_dim = 2 * s_net.half
+    real = torch.rand(b, 3, r, r) * 2 - 1
+    mirrored = real.flip(3)
+    # V step, S frozen.
+    rot, ccss, cls, z = sample(b, style_dim)
+    with torch.no_grad():
+        fake = s_frozen(rot, z)
+    score_real, style_real, heads_real = v(real)
+    score_fake, style_fake, heads_fake = v(fake)
+    eps = torch.rand(b, 1, 1, 1)
+    x_hat = (fake + (real - fake) * eps).requires_grad_(True)
+    (grad,) = torch.autograd.grad(v(x_hat)[0].sum(), x_hat, create_graph=True)
+    gp = ((grad.square().flatten(1).sum(1) + 1e-8).sqrt() - 1).square().mean()
+    l_dis = -score_real.mean() + score_fake.mean() + 0.001 * score_real.square().mean() + 10 * gp
+    l_sv = F.mse_loss(style_fake, z) + viewpoint_loss(heads_fake, ccss, cls)
+    cos, sin = cos_sin(heads_real)
+    reconstructed = s_frozen(rotations(cos, sin), style_real)
+    a, c = phi(real), phi(reconstructed)
+    l_imc = (1 - F.cosine_similarity(a, c, dim=1, eps=1e-8)).mean()
+    _, _, heads_mirrored = v(mirrored)
+    targets = [(lc.exp().detach(), FLIP_CLASS[sl.argmax(1)]) for lc, sl in heads_real]
+    t_ccss = torch.stack([t[0] for t in targets], 1)
+    t_cls = torch.stack([t[1] for t in targets], 1)
+    l_sym = viewpoint_loss(heads_mirrored, t_ccss, t_cls)
+    loss_v = l_dis + 0.8 * l_sv + 0.4 * l_imc + 0.4 * l_sym
+    opt_v.zero_grad(set_to_none=True)
+    loss_v.backward()
+    opt_v.step()
+    # S step, V frozen: the triple batch (z0, v0), (z0, v1), (z1, v0) and the flip images.
+    g = max(-(-b // 3), 1)
+    rot0, ccss0, cls0, z0 = sample(g, style_dim)
+    rot1, ccss1, cls1, z1 = sample(g, style_dim)
+    rot_t = torch.cat([rot0, rot1, rot0])
+    z_t = torch.cat([z0, z0, z1])
+    images = s_net(rot_t, z_t)
+    for p in v.parameters():
+        p.requires_grad_(False)
+    score, style_out, heads = v(images)
+    l_adv = -score.mean()
+    l_pair = F.mse_loss(style_out, z_t) + viewpoint_loss(
+        heads, torch.cat([ccss0, ccss1, ccss0]), torch.cat([cls0, cls1, cls0])
+    )
+    m = torch.tensor([-1.0, 1.0, 1.0])
+    flipped_view = s_net(rot0 * (m[:, None] * m[None, :]), z0)  # R(-a, e, -t) = M R M
+    l_fc = F.smooth_l1_loss(flipped_view, images[:g].flip(3).detach())
+    loss_s = l_adv + 0.8 * l_pair + 0.5 * l_fc
+    opt_s.zero_grad(set_to_none=True)
+    loss_s.backward()
+    opt_s.step()
+    for p in v.parameters():
+        p.requires_grad_(True)
+    with torch.no_grad():
+        for p_ema, p_s, p_f in zip(s_ema.parameters(), s_net.parameters(), s_frozen.parameters()):
+            p_ema.lerp_(p_s, 1 - 0.999)
+            p_f.copy_(p_s)
+
+
+def count_macs(module, run):
+    """Multiply-accumulates of every conv and linear that `run` executes in `module`, counted
+    from the shapes the layers see (forward hooks), not from a formula."""
+    total = [0]
+
+    def hook(layer, inputs, output):
+        if isinstance(layer, (EqualConv2d, EqualConv3d)):
+            k = layer.weight[0].numel()  # Cin * kernel volume
+            total[0] += output.numel() * k
+        elif isinstance(layer, EqualLinear):
+            total[0] += output.numel() * layer.weight.shape[1]
+
+    handles = [m.register_forward_hook(hook) for m in module.modules()]
+    with torch.no_grad():
+        run()
+    for h in handles:
+        h.remove()
+    return total[0]
+
+
 SMALL_S_CONV3D = [(128, 128, 4), (128, 64, 8), (64, 64, 8), (64, 32, 16), (32, 32, 16),
                   (32, 16, 16), (16, 16, 16)]
 
@@ -324,8 +482,23 @@ def main():
         loss.backward()
         opt_s.step()
 
+    s_frozen, s_ema = SynthesisNet(a.preset), SynthesisNet(a.preset)
+    s_frozen.load_state_dict(s_net.state_dict())
+    s_ema.load_state_dict(s_net.state_dict())
+    for p in list(s_frozen.parameters()) + list(s_ema.parameters()):
+        p.requires_grad_(False)
+    phi = RandomConv()
+    iteration = timed(
+        a.repeats, lambda: iteration_step(v, opt, s_net, s_frozen, s_ema, opt_s, phi, b, r)
+    )
+    # MACs per image of the layers as they ran, against our formula (ssv-train presets).
+    v_macs = count_macs(v, lambda: v(real)) // b
+    s_macs = count_macs(s_net, lambda: s_net(rotation, s_style)) // b
     report = {
         "preset": a.preset,
+        "iteration": iteration,
+        "v_gmacs_counted": v_macs * 1e-9,
+        "s_gmacs_counted": s_macs * 1e-9,
         "batch_size": b,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
@@ -340,6 +513,10 @@ def main():
     else:
         print(f"PyTorch {report['torch']}, {a.threads} threads, preset {a.preset} batch {b}"
               f" (V {report['v_gmacs']:.3f} GMACs per image), median of {a.repeats}")
+        print(f"MACs per image counted from the layers as they ran: V {v_macs * 1e-9:.4f} G,"
+              f" S {s_macs * 1e-9:.4f} G (formulas: V {report['v_gmacs']:.4f}, S {report['s_gmacs']:.4f})")
+        t = report["iteration"]
+        print(f"{'iteration':20} {t['median_s']:8.3f} s  min {t['min_s']:.3f}")
         for part in ["v_forward_backward", "gradient_penalty", "s_forward_backward"]:
             t = report[part]
             g = report["s_gmacs" if part.startswith("s_") else "v_gmacs"] * b
