@@ -58,8 +58,19 @@ pub fn enable() -> Result<()> {
 /// Runs `f` on a fresh thread whose backward passes keep their graph and on which the fused
 /// ops' gradients are differentiable, and returns its result: the inner backward of a
 /// gradient penalty, whose gradients are differentiated again on the calling thread.
+///
+/// Inside a rayon pool of its own (a part of a split batch runs on a one-thread pool), the
+/// fresh thread gets a pool of that size, so that the inner backward stays on the part's cores.
 pub fn differentiable<R: Send>(f: impl FnOnce() -> Result<R> + Send) -> Result<R> {
     enable()?;
+    if rayon::current_thread_index().is_some() {
+        // A pool's new worker is a fresh thread: it reads the variable as `enable` left it.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(rayon::current_num_threads())
+            .build()
+            .map_err(candle_core::Error::wrap)?;
+        return pool.install(|| fused::with_differentiable_gradients(f));
+    }
     std::thread::scope(|s| {
         s.spawn(|| fused::with_differentiable_gradients(f))
             .join()

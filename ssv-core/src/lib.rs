@@ -5,6 +5,7 @@
 //! viewpoint-aware synthesis network S (supplementary Table 5), the layers they are built from,
 //! the viewpoint encoding of Sec. 3, rotations, and the safetensors checkpoint format.
 
+pub mod collective;
 pub mod double_backward;
 pub mod kernels;
 pub mod layers;

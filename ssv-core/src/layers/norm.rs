@@ -8,6 +8,8 @@
 
 use candle_core::{bail, Result, Tensor, D};
 
+use crate::collective;
+
 pub use crate::kernels::composed::{instance_norm, EPS};
 
 /// PixelNorm: `z / sqrt(mean(z^2) + 1e-8)` along the feature axis of (B, N).
@@ -34,16 +36,33 @@ pub fn minibatch_stddev(xs: &Tensor, per_sample: bool) -> Result<Tensor> {
         // A batch of one has zero variance.
         Tensor::ones((b, 1, h, w), xs.dtype(), xs.device())?.affine(STDDEV_EPS.sqrt(), 0.0)?
     } else {
-        let centered = xs.broadcast_sub(&xs.mean_keepdim(0)?)?;
-        let std = (centered.sqr()?.mean_keepdim(0)? + STDDEV_EPS)?
-            .sqrt()?
-            .mean_all()?;
+        let std = match collective::current() {
+            None => {
+                let centered = xs.broadcast_sub(&xs.mean_keepdim(0)?)?;
+                (centered.sqr()?.mean_keepdim(0)? + STDDEV_EPS)?
+                    .sqrt()?
+                    .mean_all()?
+            }
+            Some(part) => split_batch_std(xs, &part)?,
+        };
         // `cat` is fast only on contiguous pieces; this one is small.
         std.reshape((1, 1, 1, 1))?
             .broadcast_as((b, 1, h, w))?
             .contiguous()?
     };
     Tensor::cat(&[&xs.contiguous()?, &std], 1)
+}
+
+/// The stddev statistic of a batch split over a [`collective::Group`], `xs` being this part's
+/// rows: the two passes of the unsplit statistic (the mean, then the squared deviations), each
+/// summed over the parts, so value and gradient are the whole batch's.
+fn split_batch_std(xs: &Tensor, part: &collective::Member) -> Result<Tensor> {
+    let rows = Tensor::new(&[xs.dim(0)? as f64], xs.device())?;
+    let n = part.all_reduce_sum(&rows)?.to_vec1::<f64>()?[0];
+    let mean = (part.all_reduce_sum(&xs.sum_keepdim(0)?)? / n)?;
+    let centered = xs.broadcast_sub(&mean)?;
+    let var = (part.all_reduce_sum(&centered.sqr()?.sum_keepdim(0)?)? / n)?;
+    (var + STDDEV_EPS)?.sqrt()?.mean_all()
 }
 
 #[cfg(test)]
@@ -190,6 +209,52 @@ mod tests {
             })
             .collect();
         assert!(max_abs_diff(&pixel_norm(&z)?, &want)? < 1e-14);
+        Ok(())
+    }
+
+    /// Split over 3 threads as a collective group, the stddev channel and the gradient of a
+    /// weighted sum of it (f64) equal the whole batch's to 1e-12.
+    #[test]
+    fn split_minibatch_stddev_matches_the_whole_batch() -> Result<()> {
+        let x = uniform(&[7, 3, 2, 2], 17, -1.0, 1.0)?;
+        let w = uniform(&[7, 4, 2, 2], 18, -1.0, 1.0)?;
+        let gradient = |x: &Tensor, w: &Tensor| -> Result<(Vec<f64>, Vec<f64>)> {
+            let x = Var::from_tensor(x)?;
+            let out = minibatch_stddev(x.as_tensor(), false)?;
+            let grads = (out.clone() * w)?.sum_all()?.backward()?;
+            Ok((values(&out)?, values(grads.get(x.as_tensor()).unwrap())?))
+        };
+        let (whole_out, whole_grad) = gradient(&x, &w)?;
+        let rows = [(0, 3), (3, 2), (5, 2)];
+        let group = collective::Group::new(rows.len());
+        let parts: Vec<Result<(Vec<f64>, Vec<f64>)>> = std::thread::scope(|s| {
+            let handles: Vec<_> = rows
+                .iter()
+                .enumerate()
+                .map(|(rank, &(start, len))| {
+                    let (group, x, w) = (&group, &x, &w);
+                    s.spawn(move || {
+                        collective::as_member(group.member(rank), || {
+                            gradient(&x.narrow(0, start, len)?, &w.narrow(0, start, len)?)
+                        })
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let (mut out, mut grad) = (Vec::new(), Vec::new());
+        for part in parts {
+            let (o, g) = part?;
+            out.extend(o);
+            grad.extend(g);
+        }
+        for (got, want) in [(&out, &whole_out), (&grad, &whole_grad)] {
+            let worst = got
+                .iter()
+                .zip(want)
+                .fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(worst < 1e-12, "differs by {worst}");
+        }
         Ok(())
     }
 

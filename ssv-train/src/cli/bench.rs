@@ -18,6 +18,14 @@ pub struct BenchArgs {
     /// Timed repeats of each part (after one warm-up)
     #[arg(long, default_value_t = 5)]
     pub repeats: usize,
+    /// Threads: 2 or more split the iteration's batch into that many parts, one core each;
+    /// 1 runs on one core. Default: the whole batch on RAYON_NUM_THREADS threads
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub threads: Option<u32>,
+    /// With --threads N: the whole batch on an N-thread pool instead of N parts (each
+    /// kernel parallel), to compare the two
+    #[arg(long, requires = "threads")]
+    pub no_split: bool,
     /// JSON instead of a table
     #[arg(long)]
     pub json: bool,
@@ -29,16 +37,46 @@ impl BenchArgs {
             net,
             batch_size,
             repeats,
+            threads,
+            no_split,
             json,
         } = self;
-        let report =
-            ssv_train::bench::bench(net.model()?, batch_size, repeats, &net.device.open()?)?;
+        let device = net.device.open()?;
+        let model = net.model()?;
+        let (pool, parts) = match (threads, no_split) {
+            (None, _) => (None, 1),
+            (Some(n), true) => (Some(n as usize), 1),
+            (Some(n), false) => (Some(1), n as usize),
+        };
+        let run = || -> Result<_> {
+            Ok(ssv_train::bench::bench(
+                model.clone(),
+                batch_size,
+                repeats,
+                parts,
+                &device,
+            )?)
+        };
+        let report = match pool {
+            None => run()?,
+            Some(n) => rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()?
+                .install(run)?,
+        };
         if json {
             println!("{}", serde_json::to_string(&report)?);
         } else {
             println!(
-                "preset {} batch {} (V {:.3} GMACs, S {:.3} GMACs per image), median of {}",
-                report.preset, report.batch_size, report.v_gmacs, report.s_gmacs, report.repeats
+                "preset {} batch {} in {} part(s) on {} thread(s) (V {:.3} GMACs, S {:.3} GMACs \
+                 per image), median of {}",
+                report.preset,
+                report.batch_size,
+                report.parts,
+                report.threads,
+                report.v_gmacs,
+                report.s_gmacs,
+                report.repeats
             );
             println!(
                 "{:<22} {:>10} {:>10} {:>10}",

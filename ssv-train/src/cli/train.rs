@@ -62,6 +62,11 @@ pub struct TrainArgs {
     /// overriding the recipe's values
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Threads for one run: 2 or more split each step's batch into that many parts, one core
+    /// each (the same step to rounding); 1 runs on one core. Default: the whole batch, its
+    /// kernels on RAYON_NUM_THREADS threads (all cores)
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub threads: Option<u32>,
 }
 
 impl TrainArgs {
@@ -82,6 +87,7 @@ impl TrainArgs {
             init,
             recipe,
             config,
+            threads,
         } = self;
         let base = recipe.unwrap_or_default().config();
         // An explicit recipe or config file is an override a resumed run applies; without
@@ -133,8 +139,17 @@ impl TrainArgs {
                 batch_size,
             },
             progress: std::io::stderr().is_terminal(),
+            parts: threads.map_or(1, |n| n as usize),
         };
-        let summary = session::train(&options, &device.open()?, &stop)?;
+        let device = device.open()?;
+        let summary = match threads {
+            // One part on a pool of one thread, so that the kernels run serially too.
+            Some(1) => rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()?
+                .install(|| anyhow::Ok(session::train(&options, &device, &stop)?))?,
+            _ => session::train(&options, &device, &stop)?,
+        };
         let ckpt = summary
             .checkpoint
             .as_ref()

@@ -25,6 +25,10 @@ pub struct PartTiming {
 pub struct BenchReport {
     pub preset: String,
     pub batch_size: usize,
+    /// Parts the iteration's batch is split into, one thread each (1: whole).
+    pub parts: usize,
+    /// Threads the run used: the parts, or the pool the whole batch ran on.
+    pub threads: usize,
     pub repeats: usize,
     pub v_gmacs: f64,
     pub s_gmacs: f64,
@@ -73,11 +77,14 @@ fn time(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<PartTiming>
     })
 }
 
-/// Times each part `repeats` times (after one warm-up) with random weights and images.
+/// Times each part `repeats` times (after one warm-up) with random weights and images. The
+/// iteration runs its batch in `parts` parts ([`Trainer::set_parts`]); the parts below it
+/// always run whole, on the current rayon pool.
 pub fn bench(
     model: ModelConfig,
     batch_size: usize,
     repeats: usize,
+    parts: usize,
     device: &Device,
 ) -> Result<BenchReport> {
     let config = TrainConfig {
@@ -85,6 +92,7 @@ pub fn bench(
         ..TrainConfig::default()
     };
     let mut trainer = Trainer::new(model.clone(), config, 0, device)?;
+    trainer.set_parts(parts)?;
     let r = model.v.resolution;
     let real = Tensor::rand(-1f32, 1., (batch_size, 3, r, r), device)?;
     let mirrored = losses::flip_horizontal(&real)?;
@@ -122,6 +130,11 @@ pub fn bench(
     Ok(BenchReport {
         preset: model.preset.clone(),
         batch_size,
+        parts,
+        threads: match parts {
+            1 => rayon::current_num_threads(),
+            n => n,
+        },
         repeats,
         v_gmacs: model.v.macs_per_image() as f64 * 1e-9,
         s_gmacs: model.s.as_ref().map_or(0, |s| s.macs_per_image()) as f64 * 1e-9,

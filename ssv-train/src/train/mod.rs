@@ -13,5 +13,6 @@ pub mod refinable;
 pub mod run;
 pub mod sampling;
 pub mod session;
+mod split;
 pub mod trainer;
 pub mod visuals;

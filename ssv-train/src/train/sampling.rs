@@ -73,18 +73,62 @@ pub fn uniform(rng: &mut impl Rng, n: usize, device: &Device) -> Result<Tensor> 
 /// crop jitter of a real collection, which a synthesis network's centred output lacks.
 pub fn shift(rng: &mut impl Rng, images: &Tensor, max_shift: f64) -> Result<Tensor> {
     let (b, _c, h, w) = images.dims4()?;
-    let k = (max_shift * w.max(h) as f64).round() as usize;
-    if k == 0 {
-        return Ok(images.clone());
+    Shifts::draw(rng, b, max_shift, (h, w)).apply(images)
+}
+
+/// The random moves of [`shift`], drawn apart from the images they move: a batch split over
+/// threads draws them once for the whole batch, then moves each part's rows.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Shifts {
+    /// The border repeated on each side, in pixels (0: no move).
+    border: usize,
+    /// `(dy, dx)` per image, each in `0..=2 * border`.
+    moves: Vec<(usize, usize)>,
+}
+
+impl Shifts {
+    /// `n` moves for (h, w) images, drawn as [`shift`] draws them (none when they round to 0).
+    pub fn draw(rng: &mut impl Rng, n: usize, max_shift: f64, (h, w): (usize, usize)) -> Self {
+        let border = (max_shift * w.max(h) as f64).round() as usize;
+        let moves = match border {
+            0 => Vec::new(),
+            k => (0..n)
+                .map(|_| (rng.random_range(0..=2 * k), rng.random_range(0..=2 * k)))
+                .collect(),
+        };
+        Self { border, moves }
     }
-    let padded = images.pad_with_same(2, k, k)?.pad_with_same(3, k, k)?;
-    let moved = (0..b)
-        .map(|i| {
-            let (dy, dx) = (rng.random_range(0..=2 * k), rng.random_range(0..=2 * k));
-            padded.narrow(0, i, 1)?.narrow(2, dy, h)?.narrow(3, dx, w)
-        })
-        .collect::<Result<Vec<_>>>()?;
-    Tensor::cat(&moved, 0)
+
+    /// The moves of rows `start..start + len`.
+    pub fn narrow(&self, start: usize, len: usize) -> Self {
+        Self {
+            border: self.border,
+            moves: match self.border {
+                0 => Vec::new(),
+                _ => self.moves[start..start + len].to_vec(),
+            },
+        }
+    }
+
+    /// `images` (B, C, H, W), image `i` moved by move `i`.
+    pub fn apply(&self, images: &Tensor) -> Result<Tensor> {
+        let k = self.border;
+        if k == 0 {
+            return Ok(images.clone());
+        }
+        let (b, _c, h, w) = images.dims4()?;
+        if b != self.moves.len() {
+            candle_core::bail!("{} shifts for {b} images", self.moves.len());
+        }
+        let padded = images.pad_with_same(2, k, k)?.pad_with_same(3, k, k)?;
+        let moved = self
+            .moves
+            .iter()
+            .enumerate()
+            .map(|(i, &(dy, dx))| padded.narrow(0, i, 1)?.narrow(2, dy, h)?.narrow(3, dx, w))
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&moved, 0)
+    }
 }
 
 /// (n, 3, 3) rotation matrices of host viewpoints.
@@ -127,6 +171,17 @@ impl Synthetic {
     ) -> Result<Self> {
         let viewpoints = viewpoints(rng, n, range);
         Self::new(viewpoints, styles(rng, n, style_dim, device)?)
+    }
+
+    /// The draws `rows`, in that order (rotations and targets recomputed from their
+    /// viewpoints, so they equal the full draw's rows).
+    pub fn select(&self, rows: &[usize]) -> Result<Self> {
+        let index: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
+        let index = Tensor::from_vec(index, rows.len(), self.styles.device())?;
+        Self::new(
+            rows.iter().map(|&r| self.viewpoints[r]).collect(),
+            self.styles.index_select(&index, 0)?,
+        )
     }
 
     /// The same styles seen from the mirrored viewpoints `(-a, e, -t)`.

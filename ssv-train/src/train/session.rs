@@ -44,6 +44,9 @@ pub struct TrainOptions {
     /// Flags given explicitly on the command line, applied over a resumed run's saved config.
     pub overrides: Overrides,
     pub progress: bool,
+    /// Threads each step's batch is split over, one core each
+    /// ([`crate::trainer::Trainer::set_parts`]); 1: the whole batch at once.
+    pub parts: usize,
 }
 
 /// Command-line values that replace a resumed run's saved ones.
@@ -155,6 +158,7 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
             trainer
         }
     };
+    trainer.set_parts(options.parts)?;
     run.write_config(&trainer)?;
     let resolution = trainer.model_config().v.resolution as u32;
     let folder = Arc::new(ImageFolder::open(&options.data, resolution)?);

@@ -7,6 +7,7 @@
 //! weights, and backward never spends time on the frozen network's weight gradients.
 
 use std::collections::{BTreeMap, HashMap};
+use std::ops::Range;
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
@@ -17,6 +18,7 @@ use ssv_core::checkpoint::{prefix, Checkpoint};
 use ssv_core::rotation::rotation_matrices_from_cos_sin;
 use ssv_core::{Lit, ModelConfig, SConfig, SynthesisNet, VConfig, ViewpointNet};
 
+use super::split::{self, Split};
 use crate::augment;
 use crate::config::{AdversarialLoss, TrainConfig};
 use crate::error::{Result, TrainError};
@@ -80,22 +82,31 @@ pub struct StepLosses {
 }
 
 /// Accumulates a weighted total and the unweighted terms, refusing non-finite values.
+///
+/// `part` is the share of the batch these terms are means over (1 for a whole batch): the
+/// total and the logged terms are scaled by it, so that the parts of a split batch add up to
+/// the whole batch's.
 struct Totals {
     step: u64,
+    part: f64,
     total: Option<Tensor>,
     terms: BTreeMap<String, f64>,
 }
 
+/// A step's loss value, its gradients (none when every term is switched off) and its terms.
+type Finished = (f64, Option<GradStore>, BTreeMap<String, f64>);
+
 impl Totals {
-    fn new(step: u64) -> Self {
+    fn new(step: u64, part: f64) -> Self {
         Self {
             step,
+            part,
             total: None,
             terms: BTreeMap::new(),
         }
     }
 
-    fn log(&mut self, name: &str, term: &Tensor) -> Result<()> {
+    fn value(&self, name: &str, term: &Tensor) -> Result<f64> {
         let value = term.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         if !value.is_finite() {
             return Err(TrainError::NonFinite {
@@ -104,13 +115,13 @@ impl Totals {
                 step: self.step,
             });
         }
-        self.terms.insert(name.into(), value);
-        Ok(())
+        Ok(value)
     }
 
     fn add(&mut self, name: &str, term: &Tensor, weight: f64) -> Result<()> {
-        self.log(name, term)?;
-        let weighted = (term * weight)?;
+        let value = self.value(name, term)?;
+        self.terms.insert(name.into(), value * self.part);
+        let weighted = (term * (weight * self.part))?;
         self.total = Some(match self.total.take() {
             None => weighted,
             Some(t) => (t + weighted)?,
@@ -119,18 +130,57 @@ impl Totals {
     }
 
     /// The total's value, and its gradients (none when every term is switched off).
-    fn finish(
-        mut self,
-        total_name: &str,
-    ) -> Result<(f64, Option<GradStore>, BTreeMap<String, f64>)> {
+    fn finish(mut self, total_name: &str) -> Result<Finished> {
         let Some(total) = self.total.take() else {
             return Ok((0.0, None, self.terms));
         };
-        self.log(total_name, &total)?;
-        let value = self.terms.remove(total_name).unwrap_or_default();
+        let value = self.value(total_name, &total)?;
         let grads = total.backward()?;
         Ok((value, Some(grads), self.terms))
     }
+}
+
+/// The random draws of a V step, all made before its losses so that the parts of a split
+/// batch take their rows of the whole batch's draws.
+struct VDraws {
+    synth: Synthetic,
+    eps: Tensor,
+    /// L_sv's crop jitter, when L_sv learns from moved images.
+    shifts: Option<sampling::Shifts>,
+}
+
+impl VDraws {
+    /// Rows `range` of every draw.
+    fn narrow(&self, range: &Range<usize>) -> Result<Self> {
+        let rows: Vec<usize> = range.clone().collect();
+        Ok(Self {
+            synth: self.synth.select(&rows)?,
+            eps: self.eps.narrow(0, range.start, range.len())?,
+            shifts: self
+                .shifts
+                .as_ref()
+                .map(|s| s.narrow(range.start, range.len())),
+        })
+    }
+}
+
+/// The parts' results added up, in rank order.
+fn add_up(parts: Vec<Finished>, vars: &VarMap) -> Result<Finished> {
+    let mut value = 0.0;
+    let mut terms = BTreeMap::new();
+    let mut stores = Vec::with_capacity(parts.len());
+    for (v, grads, part_terms) in parts {
+        value += v;
+        for (name, t) in part_terms {
+            *terms.entry(name).or_insert(0.0) += t;
+        }
+        stores.extend(grads);
+    }
+    let grads = match stores.is_empty() {
+        true => None,
+        false => Some(split::sum_gradients(&stores, vars)?),
+    };
+    Ok((value, grads, terms))
 }
 
 /// V, S, the moving average of S, both optimisers and the step counter.
@@ -153,6 +203,8 @@ pub struct Trainer {
     pub(crate) opt_v: Adam,
     pub(crate) opt_s: Adam,
     phi: Box<dyn Perceptual>,
+    /// The batch split over cores ([`Self::set_parts`]); `None`: one part.
+    split: Option<Split>,
 }
 
 impl Trainer {
@@ -216,6 +268,7 @@ impl Trainer {
             opt_v,
             opt_s,
             phi,
+            split: None,
         })
     }
 
@@ -293,6 +346,36 @@ impl Trainer {
         Ok(())
     }
 
+    /// Splits each step's batch into `parts` parts computed side by side, one core each
+    /// (1: the whole batch at once, its kernels on the current rayon pool). The result equals
+    /// the unsplit step's up to the order of floating-point sums. A step with fewer rows than
+    /// parts uses fewer; a config that augments the critic's images runs unsplit.
+    pub fn set_parts(&mut self, parts: usize) -> Result<()> {
+        if parts == 0 {
+            return Err(TrainError::Config(
+                "the batch needs at least one part".into(),
+            ));
+        }
+        self.split = match parts {
+            1 => None,
+            n => Some(Split::new(n)?),
+        };
+        Ok(())
+    }
+
+    /// The parts each step's batch is split into.
+    pub fn parts(&self) -> usize {
+        self.split.as_ref().map_or(1, Split::parts)
+    }
+
+    /// The split to run a step on, if any: augmentation draws per image from one stream
+    /// across the batch, which its parts cannot share.
+    fn active_split(&self) -> Option<&Split> {
+        self.split
+            .as_ref()
+            .filter(|_| !self.config.adversarial.augment.enabled())
+    }
+
     pub fn state(&self) -> TrainState {
         TrainState {
             step: self.step,
@@ -355,8 +438,54 @@ impl Trainer {
         real: &Tensor,
         mirrored: &Tensor,
     ) -> Result<(f64, BTreeMap<String, f64>)> {
-        let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
+        let draws = self.v_draws(real)?;
         let b = real.dim(0)?;
+        let (loss, grads, mut terms) = match self.active_split() {
+            None => self.v_losses(real, mirrored, &draws, 1.0)?,
+            Some(split) => {
+                let parts = split::ranges(b, split.parts());
+                let results = split.run(parts.len(), |rank| {
+                    let rows = &parts[rank];
+                    self.v_losses(
+                        &real.narrow(0, rows.start, rows.len())?,
+                        &mirrored.narrow(0, rows.start, rows.len())?,
+                        &draws.narrow(rows)?,
+                        rows.len() as f64 / b as f64,
+                    )
+                })?;
+                add_up(results, &self.v_vars)?
+            }
+        };
+        if let Some(grads) = grads {
+            self.opt_v.step(&grads)?;
+        }
+        let (cfg, w) = (&self.config, &self.config.weights);
+        if let (Some(wass), Some(drift)) =
+            (terms.get("L_dis.wasserstein"), terms.get("L_dis.drift"))
+        {
+            let gp = terms
+                .get("L_dis.gradient_penalty")
+                .copied()
+                .unwrap_or_default();
+            // As optimised: a lazy penalty counts k times on the steps that compute it.
+            let k = cfg.gradient_penalty_every as f64;
+            let l_dis = wass + w.drift * drift + w.gradient_penalty * k * gp;
+            terms.insert("L_dis".into(), l_dis);
+        }
+        if let Some(logistic) = terms.get("L_dis.logistic") {
+            let r1 = terms.get("L_dis.r1").copied().unwrap_or_default();
+            let k = cfg.gradient_penalty_every as f64;
+            let l_dis = logistic + cfg.adversarial.r1_gamma / 2.0 * k * r1;
+            terms.insert("L_dis".into(), l_dis);
+        }
+        Ok((loss, terms))
+    }
+
+    /// The V step's draws for a batch like `real`, in the order the step has always drawn them
+    /// from its stream: S's viewpoints and styles, the penalty's mixing weights, L_sv's moves.
+    fn v_draws(&self, real: &Tensor) -> Result<VDraws> {
+        let cfg = &self.config;
+        let (b, _c, h, w) = real.dims4()?;
         let mut rng = sampling::rng(self.seed, self.step, Purpose::VStep);
         let synth = Synthetic::draw(
             &mut rng,
@@ -366,10 +495,27 @@ impl Trainer {
             &self.device,
         )?;
         let eps = sampling::uniform(&mut rng, b, &self.device)?;
+        let sv = cfg.losses.sv && self.step >= cfg.sv_from;
+        let moved = sv && (cfg.sv_from_average || cfg.sv_shift != 0.0);
+        let shifts = moved.then(|| sampling::Shifts::draw(&mut rng, b, cfg.sv_shift, (h, w)));
+        Ok(VDraws { synth, eps, shifts })
+    }
+
+    /// The V step's losses on `real` (and its mirror image) with `draws` of the same rows,
+    /// scaled by `part`, the rows' share of the batch; then their gradients.
+    fn v_losses(
+        &self,
+        real: &Tensor,
+        mirrored: &Tensor,
+        draws: &VDraws,
+        part: f64,
+    ) -> Result<Finished> {
+        let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
+        let VDraws { synth, eps, shifts } = draws;
         let adversarial = &cfg.adversarial;
         let augmenting = adversarial.augment.enabled();
         let mut aug_rng = sampling::augment_rng(self.seed, self.step, Purpose::VStep);
-        let mut totals = Totals::new(self.step);
+        let mut totals = Totals::new(self.step, part);
         let out_real = self.v.forward(real)?;
         let sv = on.sv && self.step >= cfg.sv_from;
         if on.dis || sv {
@@ -413,7 +559,7 @@ impl Trainer {
                 let penalise = self.step.is_multiple_of(every);
                 match adversarial.loss {
                     AdversarialLoss::WganGp => {
-                        let eps = penalise.then_some(&eps);
+                        let eps = penalise.then_some(eps);
                         let d = losses::l_dis(&self.v, &c_real, &c_fake, &real_in, &fake_in, eps)?;
                         totals.add("L_dis.wasserstein", &d.wasserstein, 1.0)?;
                         totals.add("L_dis.drift", &d.drift, w.drift)?;
@@ -444,8 +590,10 @@ impl Trainer {
                     Some(out) if sv_on_fake => out,
                     _ => {
                         let lesson = averaged.as_ref().unwrap_or(&fake);
-                        self.v
-                            .forward(&sampling::shift(&mut rng, lesson, cfg.sv_shift)?)?
+                        let Some(shifts) = shifts else {
+                            unreachable!("v_draws draws the moves whenever L_sv's images move")
+                        };
+                        self.v.forward(&shifts.apply(lesson)?)?
                     }
                 };
                 let sv = losses::l_sv(&out_sv, &synth.styles, &synth.targets)?;
@@ -468,45 +616,50 @@ impl Trainer {
             let sym = losses::l_sym(&out_real, &out_mirrored, on.sym_style)?;
             totals.add("L_sym", &sym, w.v_flip)?;
         }
-        let (loss, grads, mut terms) = totals.finish("loss_v")?;
-        if let Some(grads) = grads {
-            self.opt_v.step(&grads)?;
-        }
-        if let (Some(wass), Some(drift)) =
-            (terms.get("L_dis.wasserstein"), terms.get("L_dis.drift"))
-        {
-            let gp = terms
-                .get("L_dis.gradient_penalty")
-                .copied()
-                .unwrap_or_default();
-            // As optimised: a lazy penalty counts k times on the steps that compute it.
-            let k = cfg.gradient_penalty_every as f64;
-            let l_dis = wass + w.drift * drift + w.gradient_penalty * k * gp;
-            terms.insert("L_dis".into(), l_dis);
-        }
-        if let Some(logistic) = terms.get("L_dis.logistic") {
-            let r1 = terms.get("L_dis.r1").copied().unwrap_or_default();
-            let k = cfg.gradient_penalty_every as f64;
-            let l_dis = logistic + cfg.adversarial.r1_gamma / 2.0 * k * r1;
-            terms.insert("L_dis".into(), l_dis);
-        }
-        Ok((loss, terms))
+        totals.finish("loss_v")
     }
 
     /// The S step (V frozen): `L_adv + w L_sv,pair + w L_fc`, then the moving average.
     /// `batch_size` real images' worth: the triple batch has `ceil(B / 3)` per group.
     pub fn s_step(&mut self, batch_size: usize) -> Result<(f64, BTreeMap<String, f64>)> {
-        let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
+        let cfg = &self.config;
         let group = batch_size.div_ceil(3).max(1);
         let mut rng = sampling::rng(self.seed, self.step, Purpose::SStep);
         let style_dim = self.s_config.style_dim();
-        let sv_pair = on.sv_pair && self.step >= cfg.sv_pair_from;
-        let synth = match sv_pair {
+        let synth = match cfg.losses.sv_pair && self.step >= cfg.sv_pair_from {
             true => sampling::pair_batch(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
             // As many images as the triple batch, so that L_adv's batch does not shrink.
             false => Synthetic::draw(&mut rng, 3 * group, style_dim, &cfg.sampling, &self.device)?,
         };
-        let mut totals = Totals::new(self.step);
+        let (loss, grads, terms) = match self.active_split() {
+            None => self.s_losses(&synth, group, 1.0)?,
+            Some(split) => {
+                // A part takes whole triples (z0, v0), (z0, v1), (z1, v0), so that L_sv,pair
+                // and L_fc, which pair rows of the triple batch, stay inside it.
+                let parts = split::ranges(group, split.parts());
+                let results = split.run(parts.len(), |rank| {
+                    let rows: Vec<usize> = (0..3)
+                        .flat_map(|k| parts[rank].clone().map(move |i| k * group + i))
+                        .collect();
+                    let share = parts[rank].len();
+                    self.s_losses(&synth.select(&rows)?, share, share as f64 / group as f64)
+                })?;
+                add_up(results, &self.s_vars)?
+            }
+        };
+        if let Some(grads) = grads {
+            self.opt_s.step(&grads)?;
+            self.update_ema()?;
+        }
+        Ok((loss, terms))
+    }
+
+    /// The S step's losses on a triple batch of `group` rows per third, scaled by `part`, its
+    /// share of the step's triple batch; then their gradients.
+    fn s_losses(&self, synth: &Synthetic, group: usize, part: f64) -> Result<Finished> {
+        let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
+        let sv_pair = on.sv_pair && self.step >= cfg.sv_pair_from;
+        let mut totals = Totals::new(self.step, part);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
         let adversarial = &cfg.adversarial;
         let augmenting = adversarial.augment.enabled();
@@ -549,12 +702,7 @@ impl Trainer {
             let fc = losses::l_fc(&flipped_view, &images.narrow(0, 0, group)?)?;
             totals.add("L_fc", &fc, w.s_flip)?;
         }
-        let (loss, grads, terms) = totals.finish("loss_s")?;
-        if let Some(grads) = grads {
-            self.opt_s.step(&grads)?;
-            self.update_ema()?;
-        }
-        Ok((loss, terms))
+        totals.finish("loss_s")
     }
 
     fn update_ema(&self) -> Result<()> {
