@@ -231,7 +231,8 @@ impl Trainer {
             |vars: &VarMap, part: &str| VarBuilder::from_varmap(vars, DType::F32, device).pp(part);
         let v = ViewpointNet::new(&model.v, vb(&v_vars, prefix::V))?;
         let s = SynthesisNet::new(&s_config, vb(&s_vars, prefix::S))?;
-        let s_ema = SynthesisNet::new(&s_config, vb(&ema_vars, prefix::S_EMA))?;
+        // Creates the moving average's variables; the network that reads them is built below.
+        SynthesisNet::new(&s_config, vb(&ema_vars, prefix::S_EMA))?;
         let mut init = sampling::rng(seed, 0, Purpose::Init);
         for vars in [&v_vars, &s_vars] {
             reseed_normal_weights(vars, &mut init)?;
@@ -239,6 +240,9 @@ impl Trainer {
         copy_vars(&s_vars, prefix::S, &ema_vars, prefix::S_EMA)?;
         let v_frozen = ViewpointNet::new(&model.v, frozen_view(&v_vars, device).pp(prefix::V))?;
         let s_frozen = SynthesisNet::new(&s_config, frozen_view(&s_vars, device).pp(prefix::S))?;
+        // Nothing differentiates the moving average: on detached views its images record no
+        // graph, which a sweep of 48 batches at 64 px would otherwise hold, gigabytes of it.
+        let s_ema = SynthesisNet::new(&s_config, frozen_view(&ema_vars, device).pp(prefix::S_EMA))?;
         let mapping = format!("{}.mapping.", prefix::S);
         let (mapping_scale, s_scale) = (config.mapping_lr_scale, config.s_lr_scale);
         let opt_v = Adam::new(&v_vars, config.adam.clone(), |_| 1.0)?;
