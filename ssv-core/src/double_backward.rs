@@ -43,8 +43,14 @@ fn keep_graph_is_set() -> bool {
 pub fn enable() -> Result<()> {
     static OUTCOME: OnceLock<std::result::Result<(), String>> = OnceLock::new();
     let outcome = OUTCOME.get_or_init(|| {
-        if !keep_graph_is_set() {
+        let keep = keep_graph_is_set();
+        if !keep {
             drop_graphs_on_this_thread().map_err(|e| e.to_string())?;
+        }
+        // Before the variable is set, so that their threads latch what this one did.
+        let pools = start_part_pools().map_err(|e| e.to_string())?;
+        let _ = PART_POOLS.set(pools);
+        if !keep {
             std::env::set_var(KEEP_GRAPH, "1");
         }
         check_second_derivative().map_err(|e| e.to_string())
@@ -53,6 +59,52 @@ pub fn enable() -> Result<()> {
         Ok(()) => Ok(()),
         Err(reason) => bail!("gradients of gradients are unavailable: {reason}"),
     }
+}
+
+static PART_POOLS: OnceLock<Vec<rayon::ThreadPool>> = OnceLock::new();
+
+/// One-thread rayon pools, as many as the machine has cores (at least 8), whose threads drop the graphs of
+/// their gradients as the thread that first called [`enable`] does: the parts of a batch split
+/// over cores compute their parameter gradients there (`ssv_train`'s `Trainer::set_parts`).
+/// A thread latches candle's choice at its first backward pass, and only threads started
+/// before [`enable`] sets the variable can latch "drop", so [`enable`] starts them. Keeping
+/// the graphs instead would hold every intermediate gradient to the end of each backward pass,
+/// three to four times a step's memory.
+pub fn part_pools() -> Result<&'static [rayon::ThreadPool]> {
+    enable()?;
+    match PART_POOLS.get() {
+        Some(pools) => Ok(pools),
+        None => bail!("the part pools were not started"),
+    }
+}
+
+/// Starts [`part_pools`]' pools and waits until each thread has latched.
+fn start_part_pools() -> Result<Vec<rayon::ThreadPool>> {
+    let cores = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .max(8);
+    let (latched, wait) = std::sync::mpsc::channel::<std::result::Result<(), String>>();
+    let pools = (0..cores)
+        .map(|rank| {
+            let latched = latched.clone();
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .thread_name(move |_| format!("ssv-part-{rank}"))
+                .start_handler(move |_| {
+                    let _ = latched.send(drop_graphs_on_this_thread().map_err(|e| e.to_string()));
+                })
+                .build()
+                .map_err(candle_core::Error::wrap)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    for _ in 0..cores {
+        match wait.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => bail!("a part thread could not latch: {e}"),
+            Err(e) => bail!("a part thread did not start: {e}"),
+        }
+    }
+    Ok(pools)
 }
 
 /// Runs `f` on a fresh thread whose backward passes keep their graph and on which the fused

@@ -26,6 +26,9 @@ pub struct BenchArgs {
     /// kernel parallel), to compare the two
     #[arg(long, requires = "threads")]
     pub no_split: bool,
+    /// Time the whole iteration only, not its parts
+    #[arg(long)]
+    pub only_iteration: bool,
     /// JSON instead of a table
     #[arg(long)]
     pub json: bool,
@@ -39,6 +42,7 @@ impl BenchArgs {
             repeats,
             threads,
             no_split,
+            only_iteration,
             json,
         } = self;
         let device = net.device.open()?;
@@ -54,6 +58,7 @@ impl BenchArgs {
                 batch_size,
                 repeats,
                 parts,
+                only_iteration,
                 &device,
             )?)
         };
@@ -83,12 +88,13 @@ impl BenchArgs {
                 "part", "median s", "min s", "peak MiB"
             );
             for (name, t) in [
-                ("iteration (V + S)", &report.iteration),
-                ("V forward+backward", &report.v_forward_backward),
-                ("gradient penalty", &report.gradient_penalty),
-                ("S forward+backward", &report.s_forward_backward),
-                ("S step", &report.s_step),
+                ("iteration (V + S)", Some(&report.iteration)),
+                ("V forward+backward", report.v_forward_backward.as_ref()),
+                ("gradient penalty", report.gradient_penalty.as_ref()),
+                ("S forward+backward", report.s_forward_backward.as_ref()),
+                ("S step", report.s_step.as_ref()),
             ] {
+                let Some(t) = t else { continue };
                 println!(
                     "{name:<22} {:>10.3} {:>10.3} {:>10.0}",
                     t.median_s, t.min_s, t.peak_mib

@@ -35,13 +35,17 @@ pub struct BenchReport {
     /// `Trainer::step`: every loss of both steps, both updates, the moving average.
     pub iteration: PartTiming,
     /// V forward + backward + Adam on the real batch (viewpoint, style and score heads).
-    pub v_forward_backward: PartTiming,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub v_forward_backward: Option<PartTiming>,
     /// The gradient penalty alone: forward, input gradient, double backward, Adam.
-    pub gradient_penalty: PartTiming,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gradient_penalty: Option<PartTiming>,
     /// S forward + backward + Adam on B images (a mean-square loss): the yardstick's "S".
-    pub s_forward_backward: PartTiming,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub s_forward_backward: Option<PartTiming>,
     /// The whole S step: triple batch and flip images (about 1.33 B), V frozen, Adam, EMA.
-    pub s_step: PartTiming,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub s_step: Option<PartTiming>,
     pub images_per_s: f64,
 }
 
@@ -79,12 +83,13 @@ fn time(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<PartTiming>
 
 /// Times each part `repeats` times (after one warm-up) with random weights and images. The
 /// iteration runs its batch in `parts` parts ([`Trainer::set_parts`]); the parts below it
-/// always run whole, on the current rayon pool.
+/// always run whole, on the current rayon pool, and are left out with `only_iteration`.
 pub fn bench(
     model: ModelConfig,
     batch_size: usize,
     repeats: usize,
     parts: usize,
+    only_iteration: bool,
     device: &Device,
 ) -> Result<BenchReport> {
     let config = TrainConfig {
@@ -100,32 +105,20 @@ pub fn bench(
 
     let iteration = time(repeats, || trainer.step(&real, &mirrored).map(|_| ()))?;
 
-    let style_dim = trainer.s_config.style_dim();
-    let range = trainer.config().sampling.clone();
-    let mut rng = sampling::rng(0, 0, Purpose::VStep);
-    let synth = Synthetic::draw(&mut rng, batch_size, style_dim, &range, device)?;
-    let v_forward_backward = time(repeats, || {
-        let out = trainer.v.forward(&real)?;
-        let sv = losses::l_sv(&out, &synth.styles, &synth.targets)?;
-        let loss = ((sv.style + sv.viewpoint)? + out.score.mean_all()?)?;
-        trainer.opt_v.step(&loss.backward()?)?;
-        Ok(())
-    })?;
-
-    let fake = trainer.s.forward(&synth.rotations, &synth.styles)?.detach();
-    let eps = sampling::uniform(&mut rng, batch_size, device)?;
-    let gradient_penalty = time(repeats, || {
-        let gp = losses::gradient_penalty(&trainer.v, &real, &fake, &eps)?;
-        trainer.opt_v.step(&gp.backward()?)?;
-        Ok(())
-    })?;
-
-    let s_forward_backward = time(repeats, || {
-        let images = trainer.s.forward(&synth.rotations, &synth.styles)?;
-        trainer.opt_s.step(&images.sqr()?.mean_all()?.backward()?)?;
-        Ok(())
-    })?;
-    let s_step = time(repeats, || trainer.s_step(batch_size).map(|_| ()))?;
+    let parts_timed = match only_iteration {
+        true => None,
+        false => Some(time_parts(
+            &mut trainer,
+            &real,
+            batch_size,
+            repeats,
+            device,
+        )?),
+    };
+    let (v_forward_backward, gradient_penalty, s_forward_backward, s_step) = match parts_timed {
+        Some((a, b, c, d)) => (Some(a), Some(b), Some(c), Some(d)),
+        None => (None, None, None, None),
+    };
 
     Ok(BenchReport {
         preset: model.preset.clone(),
@@ -145,4 +138,47 @@ pub fn bench(
         s_forward_backward,
         s_step,
     })
+}
+
+/// V forward+backward, the gradient penalty, S forward+backward and the S step, each timed.
+fn time_parts(
+    trainer: &mut Trainer,
+    real: &Tensor,
+    batch_size: usize,
+    repeats: usize,
+    device: &Device,
+) -> Result<(PartTiming, PartTiming, PartTiming, PartTiming)> {
+    let style_dim = trainer.s_config.style_dim();
+    let range = trainer.config().sampling.clone();
+    let mut rng = sampling::rng(0, 0, Purpose::VStep);
+    let synth = Synthetic::draw(&mut rng, batch_size, style_dim, &range, device)?;
+    let v_forward_backward = time(repeats, || {
+        let out = trainer.v.forward(real)?;
+        let sv = losses::l_sv(&out, &synth.styles, &synth.targets)?;
+        let loss = ((sv.style + sv.viewpoint)? + out.score.mean_all()?)?;
+        trainer.opt_v.step(&loss.backward()?)?;
+        Ok(())
+    })?;
+
+    let fake = trainer.s.forward(&synth.rotations, &synth.styles)?.detach();
+    let eps = sampling::uniform(&mut rng, batch_size, device)?;
+    let gradient_penalty = time(repeats, || {
+        let gp = losses::gradient_penalty(&trainer.v, real, &fake, &eps)?;
+        trainer.opt_v.step(&gp.backward()?)?;
+        Ok(())
+    })?;
+
+    let s_forward_backward = time(repeats, || {
+        let images = trainer.s.forward(&synth.rotations, &synth.styles)?;
+        trainer.opt_s.step(&images.sqr()?.mean_all()?.backward()?)?;
+        Ok(())
+    })?;
+    let s_step = time(repeats, || trainer.s_step(batch_size).map(|_| ()))?;
+
+    Ok((
+        v_forward_backward,
+        gradient_penalty,
+        s_forward_backward,
+        s_step,
+    ))
 }

@@ -9,6 +9,7 @@
 
 use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 
 use candle_core::backprop::GradStore;
 use candle_nn::VarMap;
@@ -16,23 +17,23 @@ use ssv_core::collective::{self, Group};
 
 use crate::error::{Result, TrainError};
 
-/// One-thread pools, one per part.
+/// One-thread pools, one per part ([`ssv_core::double_backward::part_pools`]).
 pub(crate) struct Split {
-    pools: Vec<rayon::ThreadPool>,
+    pools: &'static [rayon::ThreadPool],
 }
 
 impl Split {
     pub fn new(parts: usize) -> Result<Self> {
-        let pools = (0..parts)
-            .map(|rank| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(1)
-                    .thread_name(move |_| format!("ssv-part-{rank}"))
-                    .build()
-                    .map_err(|e| TrainError::Config(format!("cannot start part {rank}: {e}")))
-            })
-            .collect::<Result<_>>()?;
-        Ok(Self { pools })
+        let all = ssv_core::double_backward::part_pools()?;
+        if parts > all.len() {
+            return Err(TrainError::Config(format!(
+                "{parts} parts: at most {} (one per core, or 8)",
+                all.len()
+            )));
+        }
+        Ok(Self {
+            pools: &all[..parts],
+        })
     }
 
     pub fn parts(&self) -> usize {
@@ -47,6 +48,10 @@ impl Split {
         parts: usize,
         f: impl Fn(usize) -> Result<R> + Sync,
     ) -> Result<Vec<R>> {
+        // Every split shares the process's part pools: two at once could each hold a pool the
+        // other's parts wait for.
+        static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+        let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
         let parts = parts.clamp(1, self.parts());
         let group = Group::new(parts);
         let first_failure = AtomicUsize::new(usize::MAX);
