@@ -1,8 +1,8 @@
 //! A step whose batch is split over cores (`Trainer::set_parts`) equals the unsplit step: every
 //! logged loss term to 1e-5, and the gradient of the network the step trains to 1e-5 of its
 //! largest element, at the `tiny` preset. The minibatch-stddev channel couples the batch, the
-//! gradient penalty differentiates through it twice, and L_sv,pair and L_fc pair rows of S's
-//! triple batch: each is covered by a config below. Leaving out the cross-part sum of the
+//! gradient penalty differentiates through it twice, and L_fc is a mean over the first third
+//! of S's triple batch only: each is covered by a config below. Leaving out the cross-part sum of the
 //! stddev statistic, or its gradient, fails them.
 //!
 //! At `mini-16` piecewise-linear activations make the gradient itself jump when rounding moves
@@ -165,7 +165,7 @@ fn the_default_game_with_a_penalty_every_step_matches_in_two_parts() {
 
 #[test]
 fn the_faces_recipe_matches_in_uneven_parts() {
-    // Batch 7: V's parts have 3, 2 and 2 rows, S's triple batch 3 triples of 1.
+    // Batch 7: V's parts have 3, 2 and 2 rows; S's triple batch of 9 rows, 3 per part.
     assert_both_steps_match(with_batch(Recipe::Faces.config(), 7), 3);
 }
 
@@ -187,7 +187,8 @@ fn the_logistic_game_with_r1_matches() {
 
 #[test]
 fn more_parts_than_rows_use_fewer_parts() {
-    // S's triple batch of batch 4 has 2 triples: its step runs in 2 parts, V's in 4.
+    // Batch 4: V's 4 parts of a row; S's triple batch of 6 rows in 4 parts, two of which have
+    // none of the plain rows that L_fc mirrors.
     assert_both_steps_match(with_batch(TrainConfig::default(), 4), 4);
 }
 

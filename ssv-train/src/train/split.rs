@@ -114,8 +114,13 @@ impl Drop for AbortOnDrop<'_> {
 /// `n` items in `parts` contiguous ranges whose lengths differ by at most one (the first ones
 /// longer); never an empty range, so fewer ranges when `n < parts`.
 pub(crate) fn ranges(n: usize, parts: usize) -> Vec<Range<usize>> {
-    let parts = parts.clamp(1, n.max(1));
-    let (base, extra) = (n / parts, n % parts);
+    even_ranges(n, parts.clamp(1, n.max(1)))
+}
+
+/// `n` items in exactly `parts` contiguous ranges whose lengths differ by at most one (the
+/// first ones longer), empty ones last when `n < parts`.
+pub(crate) fn even_ranges(n: usize, parts: usize) -> Vec<Range<usize>> {
+    let (base, extra) = (n / parts.max(1), n % parts.max(1));
     let mut start = 0;
     (0..parts)
         .map(|p| {
@@ -170,6 +175,13 @@ mod tests {
                 assert!(lens.iter().all(|&l| l > 0));
             }
         }
+    }
+
+    #[test]
+    fn even_ranges_give_every_part_a_range() {
+        assert_eq!(even_ranges(3, 2), vec![0..2, 2..3]);
+        assert_eq!(even_ranges(2, 4), vec![0..1, 1..2, 2..2, 2..2]);
+        assert_eq!(even_ranges(0, 2), vec![0..0, 0..0]);
     }
 
     #[test]

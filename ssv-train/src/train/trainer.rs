@@ -119,9 +119,14 @@ impl Totals {
     }
 
     fn add(&mut self, name: &str, term: &Tensor, weight: f64) -> Result<()> {
+        self.add_share(name, term, weight, self.part)
+    }
+
+    /// [`Self::add`] for a term that is a mean over another share of the batch than `part`.
+    fn add_share(&mut self, name: &str, term: &Tensor, weight: f64, share: f64) -> Result<()> {
         let value = self.value(name, term)?;
-        self.terms.insert(name.into(), value * self.part);
-        let weighted = (term * (weight * self.part))?;
+        self.terms.insert(name.into(), value * share);
+        let weighted = (term * (weight * share))?;
         self.total = Some(match self.total.take() {
             None => weighted,
             Some(t) => (t + weighted)?,
@@ -636,17 +641,26 @@ impl Trainer {
             false => Synthetic::draw(&mut rng, 3 * group, style_dim, &cfg.sampling, &self.device)?,
         };
         let (loss, grads, terms) = match self.active_split() {
-            None => self.s_losses(&synth, group, 1.0)?,
+            None => self.s_losses(&synth, group, (1.0, 1.0))?,
             Some(split) => {
-                // A part takes whole triples (z0, v0), (z0, v1), (z1, v0), so that L_sv,pair
-                // and L_fc, which pair rows of the triple batch, stay inside it.
-                let parts = split::ranges(group, split.parts());
-                let results = split.run(parts.len(), |rank| {
-                    let rows: Vec<usize> = (0..3)
-                        .flat_map(|k| parts[rank].clone().map(move |i| k * group + i))
+                // Every loss of the S step is a mean over rows of the triple batch; L_fc's are
+                // its first third. Each part takes a share of that third and a share of the
+                // rest, so that the parts are as even as the rows allow.
+                let parts = split.parts().min(2 * group);
+                let (plain, rest) = (
+                    split::even_ranges(group, parts),
+                    split::even_ranges(2 * group, parts),
+                );
+                let results = split.run(parts, |rank| {
+                    let rows: Vec<usize> = plain[rank]
+                        .clone()
+                        .chain(rest[rank].clone().map(|i| group + i))
                         .collect();
-                    let share = parts[rank].len();
-                    self.s_losses(&synth.select(&rows)?, share, share as f64 / group as f64)
+                    let shares = (
+                        rows.len() as f64 / (3 * group) as f64,
+                        plain[rank].len() as f64 / group as f64,
+                    );
+                    self.s_losses(&synth.select(&rows)?, plain[rank].len(), shares)
                 })?;
                 add_up(results, &self.s_vars)?
             }
@@ -658,12 +672,14 @@ impl Trainer {
         Ok((loss, terms))
     }
 
-    /// The S step's losses on a triple batch of `group` rows per third, scaled by `part`, its
-    /// share of the step's triple batch; then their gradients.
-    fn s_losses(&self, synth: &Synthetic, group: usize, part: f64) -> Result<Finished> {
+    /// The S step's losses on rows of its triple batch whose first `plain` rows are plain draws
+    /// (L_fc renders their mirror views), then their gradients. `shares` are the rows' share of
+    /// the step's triple batch and the plain rows' share of its first third, which scale the
+    /// losses over all rows and L_fc.
+    fn s_losses(&self, synth: &Synthetic, plain: usize, shares: (f64, f64)) -> Result<Finished> {
         let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
         let sv_pair = on.sv_pair && self.step >= cfg.sv_pair_from;
-        let mut totals = Totals::new(self.step, part);
+        let mut totals = Totals::new(self.step, shares.0);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
         let adversarial = &cfg.adversarial;
         let augmenting = adversarial.augment.enabled();
@@ -693,18 +709,18 @@ impl Trainer {
             totals.add("L_sv,pair.style", &pair.style, w.style)?;
             totals.add("L_sv,pair.viewpoint", &pair.viewpoint, w.viewpoint)?;
         }
-        if on.fc {
-            let plain = Synthetic::new(
-                synth.viewpoints[..group].to_vec(),
-                synth.styles.narrow(0, 0, group)?,
-            )?;
-            let mirrored = plain.mirrored_views()?;
+        if on.fc && plain > 0 {
+            let mirrored = Synthetic::new(
+                synth.viewpoints[..plain].to_vec(),
+                synth.styles.narrow(0, 0, plain)?,
+            )?
+            .mirrored_views()?;
             // The mirror image is lit from the mirrored side: S's own light, if it has one, too.
             let flipped_view =
                 self.s
                     .forward_lit(&mirrored.rotations, &mirrored.styles, Lit::Mirrored)?;
-            let fc = losses::l_fc(&flipped_view, &images.narrow(0, 0, group)?)?;
-            totals.add("L_fc", &fc, w.s_flip)?;
+            let fc = losses::l_fc(&flipped_view, &images.narrow(0, 0, plain)?)?;
+            totals.add_share("L_fc", &fc, w.s_flip, shares.1)?;
         }
         totals.finish("loss_s")
     }
