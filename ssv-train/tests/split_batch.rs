@@ -251,3 +251,28 @@ fn zero_parts_is_refused() {
     t.set_parts(1).unwrap();
     assert_eq!(t.parts(), 1);
 }
+
+/// A split run is deterministic: resumed from a checkpoint in the same number of parts, it
+/// repeats the uninterrupted split run bit for bit.
+#[test]
+fn a_split_run_resumes_exactly() {
+    let config = with_batch(Recipe::Faces.config(), 6);
+    let start = |t: &mut Trainer| t.set_parts(2).unwrap();
+    let mut straight = Trainer::new(ModelConfig::tiny(), config.clone(), 4, &CPU).unwrap();
+    start(&mut straight);
+    let expected = steps(&mut straight, 4);
+    let mut first = Trainer::new(ModelConfig::tiny(), config.clone(), 4, &CPU).unwrap();
+    start(&mut first);
+    assert_eq!(steps(&mut first, 2), expected[..2]);
+    let mut resumed = Trainer::resume(&first.checkpoint().unwrap(), config, &CPU).unwrap();
+    start(&mut resumed);
+    let (b, r) = (6, 32);
+    let tail: Vec<StepLosses> = (2..4)
+        .map(|k| {
+            let (real, mirrored) = batch(k, b, r);
+            resumed.step(&real, &mirrored).unwrap()
+        })
+        .collect();
+    assert_eq!(tail, expected[2..]);
+    assert_eq!(tensors(&resumed), tensors(&straight));
+}
