@@ -6,7 +6,11 @@
 # (`calibrate --seed 0`), scored on the other 900. Every trained row is trained once per seed.
 #
 #   scripts/reproduce-domains.sh [--seeds 0,1,2] [--jobs 2] [--steps 6000] [--refine-steps 2000]
-#       [--supervised-minutes 45] [--work DIR] [--a-work DIR] [--b-work DIR] [--report docs|none]
+#       [--supervised-steps N | --supervised-minutes M] [--work DIR] [--a-work DIR] [--b-work DIR]
+#       [--report docs|none]
+#
+# The supervised V's budget is counted in images, as the SSV runs' is: --supervised-steps of
+# `supervise`'s batch of 16, by default --steps / 2 (the images of an SSV run at batch 8).
 #
 # Rows (docs/results-domains.md):
 #   supervised on A        A's supervised bound, trained on A's labels, tested on B
@@ -33,7 +37,8 @@ seeds=0,1,2
 jobs=2
 steps=6000
 refine_steps=2000
-supervised_minutes=45
+supervised_minutes=
+supervised_steps=
 work=target/reproduce-domains
 a_work=target/reproduce
 b_work=target/reproduce-b
@@ -47,6 +52,7 @@ while [[ $# -gt 0 ]]; do
         --steps) steps=$2; shift 2 ;;
         --refine-steps) refine_steps=$2; shift 2 ;;
         --supervised-minutes) supervised_minutes=$2; shift 2 ;;
+        --supervised-steps) supervised_steps=$2; shift 2 ;;
         --work) work=$2; shift 2 ;;
         --a-work) a_work=$2; shift 2 ;;
         --b-work) b_work=$2; shift 2 ;;
@@ -63,6 +69,14 @@ for n in "$jobs" "$steps" "$refine_steps"; do
 done
 [[ $seeds =~ ^[0-9]+(,[0-9]+)*$ ]] || { echo "--seeds must be like 0,1,2, got $seeds" >&2; exit 2; }
 [[ $report_to == docs || $report_to == none ]] || { echo "--report must be docs or none, got $report_to" >&2; exit 2; }
+[[ -z $supervised_minutes || -z $supervised_steps ]] \
+    || { echo "give --supervised-steps or --supervised-minutes, not both" >&2; exit 2; }
+if [[ -z $supervised_minutes && -z $supervised_steps ]]; then supervised_steps=$((steps / 2)); fi
+if [[ -n $supervised_steps ]]; then
+    supervised=(--supervised-steps "$supervised_steps")
+else
+    supervised=(--supervised-minutes "$supervised_minutes")
+fi
 IFS=, read -r -a seed_list <<< "$seeds"
 total_steps=$((steps + refine_steps))
 
@@ -73,7 +87,7 @@ if [[ -z ${SSV_BIN:-} ]]; then
     export SSV_BIN=target/release
 fi
 bin=$SSV_BIN
-common=(--seeds "$seeds" --jobs "$jobs" --supervised-minutes "$supervised_minutes" --report none
+common=(--seeds "$seeds" --jobs "$jobs" "${supervised[@]}" --report none
     ${extra[@]+"${extra[@]}"})
 
 # 1. Domain A: SSV-Full and the supervised bound (reused when finished), scored on A.
@@ -169,6 +183,6 @@ for pair in "b:$b_work/runs/full/seed-$lowest" "refined:$work/runs/refine/seed-$
 done
 python3 scripts/python/domains_table.py --work "$work" --a-work "$a_work" --b-work "$b_work" \
     --seeds "$seeds" --steps "$steps" --refine-steps "$refine_steps" \
-    --supervised-minutes "$supervised_minutes" --images results-domains \
+    "${supervised[@]}" --images results-domains \
     --out "$out_dir/results-domains.md"
 echo "wrote $out_dir/results-domains.md" >&2

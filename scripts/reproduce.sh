@@ -7,7 +7,7 @@
 # rotation alignment, reported by median geodesic error and Acc@pi/6.
 #
 #   scripts/reproduce.sh [--category head|car] [--domain a|b] [--seeds 0,1,2] [--jobs 2] [--steps 6000]
-#       [--supervised-minutes 45] [--preset P] [--methods a,b] [--extra 'JSON-MEMBERS']
+#       [--supervised-minutes 45 | --supervised-steps N] [--preset P] [--methods a,b] [--extra 'JSON-MEMBERS']
 #       [--work DIR] [--data-work DIR] [--train-n 20000] [--test-n 1000] [--data-seed 0]
 #       [--checkpoint-every 1000] [--report docs|none]
 #
@@ -19,6 +19,8 @@
 #                 as soon as one ends), or 1 run at a time on 2 threads
 #   --steps       the budget of every self-supervised run, in steps
 #   --supervised-minutes   the supervised bound's budget, in minutes of wall time
+#   --supervised-steps     instead, in steps of `supervise`'s batch of 16 (a budget in images,
+#                 the same on every machine: 3000 is the 48,000 images of a 6000-step SSV run)
 #   --methods     a subset of the category's methods (heads: full, no-imc, no-imc-sym, supervised;
 #                 cars: full, late-pair, supervised); default all
 #   --extra       JSON members added to every self-supervised method's config, e.g.
@@ -58,6 +60,7 @@ seeds=0,1,2
 jobs=2
 steps=6000
 supervised_minutes=45
+supervised_steps=
 preset=
 methods_arg=
 extra=
@@ -76,6 +79,7 @@ while [[ $# -gt 0 ]]; do
         --jobs) jobs=$2; shift 2 ;;
         --steps) steps=$2; shift 2 ;;
         --supervised-minutes) supervised_minutes=$2; shift 2 ;;
+        --supervised-steps) supervised_steps=$2; shift 2 ;;
         --preset) preset=$2; shift 2 ;;
         --methods) methods_arg=$2; shift 2 ;;
         --extra) extra=$2; shift 2 ;;
@@ -94,6 +98,14 @@ while [[ $# -gt 0 ]]; do
 done
 [[ $jobs =~ ^[1-9][0-9]*$ ]] || { echo "--jobs must be a positive integer, got $jobs" >&2; exit 2; }
 [[ $steps =~ ^[1-9][0-9]*$ ]] || { echo "--steps must be a positive integer, got $steps" >&2; exit 2; }
+[[ -z $supervised_steps || $supervised_steps =~ ^[1-9][0-9]*$ ]] \
+    || { echo "--supervised-steps must be a positive integer, got $supervised_steps" >&2; exit 2; }
+# The supervised bound's budget: steps when given, else minutes; its done file records it.
+if [[ -n $supervised_steps ]]; then
+    supervised_budget=(--steps "$supervised_steps") supervised_done="steps=$supervised_steps"
+else
+    supervised_budget=(--minutes "$supervised_minutes") supervised_done="minutes=$supervised_minutes"
+fi
 [[ $seeds =~ ^[0-9]+(,[0-9]+)*$ ]] || { echo "--seeds must be like 0,1,2, got $seeds" >&2; exit 2; }
 [[ $report_to == docs || $report_to == none ]] || { echo "--report must be docs or none, got $report_to" >&2; exit 2; }
 [[ $domain == a || $domain == b ]] || { echo "--domain must be a or b, got $domain" >&2; exit 2; }
@@ -271,8 +283,8 @@ train_supervised() {
     mkdir -p "$dir"
     settings_of supervised > "$dir/settings.txt"
     timed "$dir" "$bin/ssv-train" supervise --labeled "$data/train" --preset "$preset" \
-        --out "$dir" --minutes "$supervised_minutes" --seed "$k"
-    echo "minutes=$supervised_minutes" > "$dir/done"
+        --out "$dir" "${supervised_budget[@]}" --seed "$k"
+    echo "$supervised_done" > "$dir/done"
 }
 export RAYON_NUM_THREADS=$threads CANDLE_NUM_THREADS=1
 tasks=()
@@ -282,7 +294,7 @@ for k in "${seed_list[@]}"; do
         # (an unfinished supervised run starts again whatever it was)
         [[ $method == supervised && ! -f $dir/done ]] || check_settings "$method" "$dir"
         if [[ -f $dir/done ]]; then
-            budget=$([[ $method == supervised ]] && echo "minutes=$supervised_minutes" || echo "steps=$steps")
+            budget=$([[ $method == supervised ]] && echo "$supervised_done" || echo "steps=$steps")
             if [[ $(cat "$dir/done") != "$budget" ]]; then
                 again=$([[ $method == supervised ]] && echo "train it again" || echo "continue it")
                 echo "note: $dir finished with $(cat "$dir/done"), not $budget; kept (remove its done to $again)" >&2
@@ -457,7 +469,8 @@ if [[ -n $pictured ]]; then
 fi
 methods_csv=$(IFS=,; echo "${report_methods[*]}")
 python3 scripts/python/results_table.py --work "$work" --data "$data" --steps "$steps" \
-    --supervised-minutes "$supervised_minutes" --preset "$preset" --category "$category" \
+    --supervised-minutes "$supervised_minutes" ${supervised_steps:+--supervised-steps "$supervised_steps"} \
+    --preset "$preset" --category "$category" \
     --methods "$methods_csv" --seeds "$seeds" --jobs "$jobs" --calibration "$calibration" \
     --extra "$extra" --pictures "$pictured" \
     --script "scripts/reproduce$([[ $category == car ]] && echo -cars).sh" --images "$report" \

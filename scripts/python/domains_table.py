@@ -158,7 +158,7 @@ def section(args) -> str:
         "domain B's test images: calibrated on 100 of them (`calibrate --seed 0`), scored on "
         f"the other n. Trained rows: seeds {seeds}; mean ± sd over the seeds, then each seed's "
         f"value. SSV runs: batch 8, `{preset}`, the `faces` recipe; the supervised V: "
-        f"{args.supervised_minutes} minutes of wall time.\n",
+        f"{supervised_budget(args)}.\n",
         *score_table(args),
         *targets(args),
         "## Pictures\n",
@@ -193,6 +193,13 @@ def merge(generated: str, existing: str) -> str:
     return title + block + ("\n" + rest if rest.strip() else "")
 
 
+def supervised_budget(args) -> str:
+    """The supervised V's budget as its runs had it."""
+    if args.supervised_steps is not None:
+        return f"{args.supervised_steps:,} steps of batch 16 ({16 * args.supervised_steps:,} images)"
+    return f"{args.supervised_minutes} minutes of wall time"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--work", required=True, type=pathlib.Path)
@@ -201,7 +208,9 @@ def main() -> None:
     parser.add_argument("--seeds", required=True, type=lambda s: [int(x) for x in s.split(",")])
     parser.add_argument("--steps", required=True, type=int)
     parser.add_argument("--refine-steps", required=True, type=int)
-    parser.add_argument("--supervised-minutes", required=True, type=int)
+    budget = parser.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--supervised-minutes", type=int)
+    budget.add_argument("--supervised-steps", type=int)
     parser.add_argument("--images", required=True)
     parser.add_argument("--out", required=True, type=pathlib.Path)
     args = parser.parse_args()

@@ -328,6 +328,14 @@ def merge(generated: str, existing: str) -> str:
     return section + ("\n" + existing if existing.strip() else "")
 
 
+def supervised_budget(args) -> str:
+    """The supervised bound's budget as the runs had it."""
+    if args.supervised_steps:
+        return f"{int(args.supervised_steps):,} steps of batch 16"
+    minutes = args.supervised_minutes
+    return f"{minutes} minute{'' if minutes == '1' else 's'} of wall time"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--work", required=True, type=pathlib.Path)
@@ -335,6 +343,7 @@ def main() -> None:
                         help="the folder with train/ and test/ (default: --work)")
     parser.add_argument("--steps", required=True, help="steps of every self-supervised run")
     parser.add_argument("--supervised-minutes", required=True)
+    parser.add_argument("--supervised-steps", help="the supervised budget in steps, if given")
     parser.add_argument("--preset", required=True)
     parser.add_argument("--category", required=True)
     parser.add_argument("--methods", default=",".join(k for k, _ in ROWS),
@@ -371,9 +380,8 @@ def main() -> None:
         f"Written by `{args.script}` (numbers are measured, not edited). Every method "
         f"uses the `{args.preset}` preset's V and was trained once per seed "
         f"(seeds {', '.join(map(str, seeds))}; {side}): each self-supervised run for "
-        f"{int(args.steps):,} steps, the supervised bound for {args.supervised_minutes} "
-        f"minute{'' if args.supervised_minutes == '1' else 's'} "
-        f"of wall time.{extra} The data, the calibration images and the scored images are the "
+        f"{int(args.steps):,} steps, the supervised bound for {supervised_budget(args)}."
+        f"{extra} The data, the calibration images and the scored images are the "
         f"same for every run. Calibration: {calibration}, fitted on 100 randomly chosen test "
         "images; the scores are over the other test images.\n"
     )

@@ -93,7 +93,7 @@ fn write_report(root: &Path, out: &Path) {
             "--refine-steps",
             "2000",
         ])
-        .args(["--supervised-minutes", "45", "--images", "results-domains"])
+        .args(["--supervised-steps", "3000", "--images", "results-domains"])
         .arg("--out")
         .arg(out)
         .output()
@@ -139,6 +139,10 @@ fn the_rows_the_verdicts_and_a_rerun() {
     assert!(
         !first.contains("99.0"),
         "a checkpoint other than --steps was read"
+    );
+    assert!(
+        first.contains("the supervised V: 3,000 steps of batch 16 (48,000 images)."),
+        "{first}"
     );
     assert!(
         first.contains("SSV-Full trained on B (12.5) beats the supervised V trained on A (20.5)"),
