@@ -519,6 +519,60 @@ fn presets_and_bench() {
     }
 }
 
+#[test]
+fn bench_and_train_split_over_threads() {
+    let out = ssv_train(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "4",
+        "--repeats",
+        "1",
+        "--threads",
+        "2",
+        "--only-iteration",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (report["parts"].as_u64(), report["threads"].as_u64()),
+        (Some(2), Some(2))
+    );
+    assert!(report["iteration"]["median_s"].as_f64().unwrap() > 0.0);
+    assert!(report.get("s_step").is_none(), "{report}");
+    let out = ssv_train(&["bench", "--preset", "tiny", "--no-split"]);
+    assert!(!out.status.success(), "--no-split needs --threads");
+
+    // The same run whole and in two parts: the same losses, to rounding.
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("images");
+    image_folder(&data);
+    let runs = [("one", "1"), ("two", "2")].map(|(name, threads)| {
+        let run = tmp.path().join(name);
+        let out = train(&data, &run, &["--steps", "3", "--threads", threads]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        losses(&run)
+    });
+    assert_eq!(runs[0].len(), 3);
+    for (a, b) in runs[0].iter().zip(&runs[1]) {
+        for key in ["loss_v", "loss_s"] {
+            let (x, y) = (a[key].as_f64().unwrap(), b[key].as_f64().unwrap());
+            assert!(
+                (x - y).abs() <= 1e-4 * x.abs().max(1.0),
+                "{key}: {x} vs {y}"
+            );
+        }
+    }
+    let out = train(
+        &data,
+        &tmp.path().join("zero"),
+        &["--steps", "1", "--threads", "0"],
+    );
+    assert!(!out.status.success());
+}
+
 /// Waits until the run has logged at least `lines` steps.
 fn wait_for_steps(run: &Path, lines: usize) {
     let start = std::time::Instant::now();
