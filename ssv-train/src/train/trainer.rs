@@ -356,14 +356,20 @@ impl Trainer {
     }
 
     /// Splits each step's batch into `parts` parts computed side by side, one core each
-    /// (1: the whole batch at once, its kernels on the current rayon pool). The result equals
-    /// the unsplit step's up to the order of floating-point sums. A step with fewer rows than
+    /// (1: the whole batch at once, its kernels on the current rayon pool), on the CPU only.
+    /// The result equals the unsplit step's up to the order of floating-point sums. A step with fewer rows than
     /// parts uses fewer; a config that augments the critic's images runs unsplit.
     pub fn set_parts(&mut self, parts: usize) -> Result<()> {
         if parts == 0 {
             return Err(TrainError::Config(
                 "the batch needs at least one part".into(),
             ));
+        }
+        if parts > 1 && !self.device.is_cpu() {
+            return Err(TrainError::Config(format!(
+                "a batch split over {parts} threads runs on the CPU only, not on {:?}",
+                self.device.location()
+            )));
         }
         self.split = match parts {
             1 => None,
