@@ -357,8 +357,9 @@ impl Trainer {
 
     /// Splits each step's batch into `parts` parts computed side by side, one core each
     /// (1: the whole batch at once, its kernels on the current rayon pool), on the CPU only.
-    /// The result equals the unsplit step's up to the order of floating-point sums. A step with fewer rows than
-    /// parts uses fewer; a config that augments the critic's images runs unsplit.
+    /// The result equals the unsplit step's up to the order of floating-point sums. A step
+    /// with fewer rows than parts uses fewer; a config that augments the critic's images runs
+    /// unsplit.
     pub fn set_parts(&mut self, parts: usize) -> Result<()> {
         if parts == 0 {
             return Err(TrainError::Config(
@@ -605,9 +606,10 @@ impl Trainer {
                     Some(out) if sv_on_fake => out,
                     _ => {
                         let lesson = averaged.as_ref().unwrap_or(&fake);
-                        let Some(shifts) = shifts else {
-                            unreachable!("v_draws draws the moves whenever L_sv's images move")
-                        };
+                        // `v_draws` draws the moves whenever L_sv's images move.
+                        let shifts = shifts.as_ref().ok_or_else(|| {
+                            TrainError::Config("L_sv's moves were not drawn".into())
+                        })?;
                         self.v.forward(&shifts.apply(lesson)?)?
                     }
                 };
