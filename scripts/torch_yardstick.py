@@ -24,7 +24,10 @@ It also counts the multiply-accumulates per image of V and S from the layers as 
 differs from ours shows.
 
 Usage: python3 scripts/torch_yardstick.py [--preset small] [--batch-size 8] [--repeats 5]
-[--threads 2] [--json] [--layers]. `--layers` instead times the forward, input gradient and
+[--threads 2] [--json] [--layers] [--check-layers]. `--check-layers` compares V's and S's
+convolutions and linears with ours layer for layer (weight shapes against `weights-format.md`,
+which our constructors generate; output shape and MACs per image printed) and exits 1 on a
+mismatch. `--layers` instead times the forward, input gradient and
 weight gradient of each of the `small` S's 3D convolutions at batch 8 on their own, as
 `cargo bench -p ssv-core --bench layers3d -- s-layers` does for ours. Needs `torch` (not a dependency of the project; only for this
 comparison). Written from our own architecture, not from any released SSV code.
@@ -33,6 +36,9 @@ comparison). Written from our own architecture, not from any released SSV code.
 import argparse
 import json
 import math
+import pathlib
+import re
+import sys
 import time
 
 import torch
@@ -424,6 +430,81 @@ def layers(batch, repeats):
         print(f"| {ci}->{co} @{n} | {cell(fwd)} | {cell(dx)} | {cell(dw)} |")
 
 
+def our_tensor_prefix(net, module_name):
+    """The name our checkpoints give a yardstick module's tensors (`weights-format.md`)."""
+    name = module_name
+    if net == "v":
+        name = re.sub(r"^blocks\.(\d+)\.0$", r"blocks.\1.conv1", name)
+        name = re.sub(r"^blocks\.(\d+)\.1$", r"blocks.\1.conv2", name)
+        name = {"final1": "final.conv1", "final2": "final.conv2"}.get(name, name)
+        name = re.sub(r"^angles\.(\d)\.",
+                      lambda m: ["azimuth", "elevation", "tilt"][int(m.group(1))] + ".", name)
+    else:
+        name = re.sub(r"^post\.", "post_rotation.", name)
+    return f"{net}.{name}"
+
+
+def our_shapes(preset):
+    """Tensor name -> shape in `preset`, from the tables `weights-format.md` generates from our
+    constructors."""
+    text = (pathlib.Path(__file__).resolve().parent.parent / "weights-format.md").read_text()
+    text = text.split("<!-- BEGIN GENERATED shape-tables -->")[1].split("<!-- END")[0]
+    shapes, column = {}, None
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 1 and cells[0] in ("V tensor", "S tensor"):
+            column = cells.index(preset) if preset in cells else None
+        elif column is not None and cells[0].startswith("`"):
+            shape = cells[column]
+            if shape != "—":
+                shapes[cells[0].strip("`")] = json.loads(shape)
+    return shapes
+
+
+def check_layers(preset):
+    """Every convolution and linear of the yardstick's V and S, layer for layer, against ours:
+    the weight's shape, and (printed) the output shape per image and the MACs the layer ran.
+    Returns the number of mismatches."""
+    torch.manual_seed(0)
+    r, style_dim = PRESETS[preset][0], PRESETS[preset][5]
+    ours = our_shapes(preset)
+    v, s_net = ViewpointNet(preset), SynthesisNet(preset)
+    runs = {"v": (v, lambda: v(torch.rand(2, 3, r, r))),
+            "s": (s_net, lambda: s_net(torch.linalg.qr(torch.randn(2, 3, 3))[0],
+                                        torch.randn(2, 2 * S_PRESETS[preset][0])))}
+    bad, seen = 0, set()
+    print(f"| layer | weight (ours) | weight (yardstick) | output per image | MACs per image |")
+    print("|---|---|---|---|---|")
+    for net, (module, run) in runs.items():
+        rows = []
+        names = {m: n for n, m in module.named_modules()}
+
+        def hook(layer, inputs, output, rows=rows, names=names):
+            if isinstance(layer, (EqualConv2d, EqualLinear)):
+                per_image = list(output.shape[1:])
+                macs = output[0].numel() * layer.weight[0].numel()
+                rows.append((names[layer], list(layer.weight.shape), per_image, macs))
+
+        handles = [m.register_forward_hook(hook) for m in module.modules()]
+        with torch.no_grad():
+            run()
+        for h in handles:
+            h.remove()
+        for module_name, weight, output, macs in rows:
+            name = our_tensor_prefix(net, module_name) + ".weight"
+            seen.add(name)
+            mine = ours.get(name)
+            ok = mine == weight
+            bad += not ok
+            print(f"| `{name[:-7]}` | {mine} | {weight}{'' if ok else ' MISMATCH'} | {output} | {macs:,} |")
+    # Every weight of ours that is a conv or linear weight must have been run by the yardstick.
+    missing = [n for n, shape in ours.items()
+               if n.endswith(".weight") and len(shape) >= 2 and n not in seen]
+    for n in missing:
+        print(f"| `{n}` | {ours[n]} | not run by the yardstick MISMATCH | | |")
+    return bad + len(missing)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--preset", default="small", choices=sorted(PRESETS))
@@ -432,8 +513,12 @@ def main():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", action="store_true")
     p.add_argument("--layers", action="store_true")
+    p.add_argument("--check-layers", action="store_true",
+                   help="compare V's and S's layers with ours, layer for layer, and exit")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
+    if a.check_layers:
+        sys.exit(1 if check_layers(a.preset) else 0)
     if a.layers:
         layers(a.batch_size, max(a.repeats, 9))
         return
