@@ -471,6 +471,24 @@ fn a_config_file_overrides_the_named_recipe() {
     );
 }
 
+/// `ssv-train bench` at the tiny preset, batch 4, one repeat, with `extra` flags: its report.
+fn bench_tiny(extra: &[&str]) -> Value {
+    let mut args = vec![
+        "bench",
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "4",
+        "--repeats",
+        "1",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let out = ssv_train(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 #[test]
 fn presets_and_bench() {
     let out = ssv_train(&["presets", "--json"]);
@@ -489,18 +507,7 @@ fn presets_and_bench() {
     assert_eq!(table["mini-16"]["v_parameters"], 732_019);
     assert!(table["mini-16"]["s_parameters"].as_u64().unwrap() > 0);
 
-    let out = ssv_train(&[
-        "bench",
-        "--preset",
-        "tiny",
-        "--batch-size",
-        "4",
-        "--repeats",
-        "1",
-        "--json",
-    ]);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = bench_tiny(&[]);
     for part in [
         "iteration",
         "v_forward_backward",
@@ -521,21 +528,7 @@ fn presets_and_bench() {
 
 #[test]
 fn bench_and_train_split_over_threads() {
-    let out = ssv_train(&[
-        "bench",
-        "--preset",
-        "tiny",
-        "--batch-size",
-        "4",
-        "--repeats",
-        "1",
-        "--threads",
-        "2",
-        "--only-iteration",
-        "--json",
-    ]);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = bench_tiny(&["--threads", "2", "--only-iteration"]);
     assert_eq!(
         (report["parts"].as_u64(), report["threads"].as_u64()),
         (Some(2), Some(2))
