@@ -497,6 +497,16 @@ impl Trainer {
         Ok((loss, terms))
     }
 
+    /// Whether this step's V learns from S's images (`L_sv`): on, and its start step reached.
+    fn sv_lesson_on(&self) -> bool {
+        self.config.losses.sv && self.step >= self.config.sv_from
+    }
+
+    /// Whether this step's S takes the paired lesson (`L_sv,pair`) and its triple batch.
+    fn sv_pair_lesson_on(&self) -> bool {
+        self.config.losses.sv_pair && self.step >= self.config.sv_pair_from
+    }
+
     /// The V step's draws for a batch like `real`, in the order the step has always drawn them
     /// from its stream: S's viewpoints and styles, the penalty's mixing weights, L_sv's moves.
     fn v_draws(&self, real: &Tensor) -> Result<VDraws> {
@@ -511,7 +521,7 @@ impl Trainer {
             &self.device,
         )?;
         let eps = sampling::uniform(&mut rng, b, &self.device)?;
-        let sv = cfg.losses.sv && self.step >= cfg.sv_from;
+        let sv = self.sv_lesson_on();
         let moved = sv && (cfg.sv_from_average || cfg.sv_shift != 0.0);
         let shifts = moved.then(|| sampling::Shifts::draw(&mut rng, b, cfg.sv_shift, (h, w)));
         Ok(VDraws { synth, eps, shifts })
@@ -533,7 +543,7 @@ impl Trainer {
         let mut aug_rng = sampling::augment_rng(self.seed, self.step, Purpose::VStep);
         let mut totals = Totals::new(self.step, part);
         let out_real = self.v.forward(real)?;
-        let sv = on.sv && self.step >= cfg.sv_from;
+        let sv = self.sv_lesson_on();
         if on.dis || sv {
             let fake = self
                 .s_frozen
@@ -643,7 +653,7 @@ impl Trainer {
         let group = batch_size.div_ceil(3).max(1);
         let mut rng = sampling::rng(self.seed, self.step, Purpose::SStep);
         let style_dim = self.s_config.style_dim();
-        let synth = match cfg.losses.sv_pair && self.step >= cfg.sv_pair_from {
+        let synth = match self.sv_pair_lesson_on() {
             true => sampling::pair_batch(&mut rng, group, style_dim, &cfg.sampling, &self.device)?,
             // As many images as the triple batch, so that L_adv's batch does not shrink.
             false => Synthetic::draw(&mut rng, 3 * group, style_dim, &cfg.sampling, &self.device)?,
@@ -686,7 +696,7 @@ impl Trainer {
     /// losses over all rows and L_fc.
     fn s_losses(&self, synth: &Synthetic, plain: usize, shares: (f64, f64)) -> Result<Finished> {
         let (cfg, w, on) = (&self.config, &self.config.weights, &self.config.losses);
-        let sv_pair = on.sv_pair && self.step >= cfg.sv_pair_from;
+        let sv_pair = self.sv_pair_lesson_on();
         let mut totals = Totals::new(self.step, shares.0);
         let images = self.s.forward(&synth.rotations, &synth.styles)?;
         let adversarial = &cfg.adversarial;
