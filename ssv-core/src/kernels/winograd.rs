@@ -15,29 +15,32 @@
 //! Inference only: no backward (training keeps [`super::conv2d::conv2d`], differentiable to
 //! any order). The transformed weights take 16/9 of the weight's memory.
 
+use std::cell::Cell;
 use std::sync::Arc;
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::gemm::{gemm_threads, matmul, View};
+use gemm::Parallelism;
+
+use super::gemm::{matmul, View};
 
 /// Transformed-input and GEMM-output buffers are sized for this many floats per chunk of
 /// tiles (16 MiB): large enough for GEMMs hundreds of columns wide, small enough to stay
 /// near the cache.
 const CHUNK_FLOATS: usize = 1 << 22;
 
-/// Below this many output pixels over the batch the GEMMs are too thin (16 columns or fewer
-/// per image at 8x8) and the transformed weights, 16/9 the size of the plain ones, cost more
-/// to stream than the saved multiply-adds gain. The value is where Winograd starts to beat
-/// direct convolution on the official V's layers (docs/performance.md).
-pub const MIN_PIXELS: usize = 256;
+/// Below this many output pixels over the batch (a single 4x4 map) the 16 GEMMs are a few
+/// columns wide and the transformed weights, 16/9 the size of the plain ones, cost more to
+/// stream than the saved multiply-adds gain; from one 8x8 map on Winograd wins
+/// (docs/performance.md).
+pub const MIN_PIXELS: usize = 64;
 
 /// Whether a layer has the channels for Winograd to pay: the transforms cost O(channels) per
-/// tile against the GEMMs' O(Cin * Cout), and for few channels the scalar transforms and the
-/// narrow, memory-bound GEMMs lose: with fewer than 128 input or 256 output channels
-/// Winograd gains nothing over direct convolution (docs/performance.md).
+/// tile against the GEMMs' O(Cin * Cout), and for few channels the shallow, memory-bound GEMMs
+/// lose to the direct kernel: with fewer than 128 input or 256 output channels Winograd gains
+/// nothing over direct convolution (docs/performance.md).
 pub fn pays_off_for(c_in: usize, c_out: usize) -> bool {
     c_in >= 128 && c_out >= 256
 }
@@ -92,62 +95,188 @@ impl Winograd3x3 {
         xs.contiguous()?.apply_op1(self.clone())
     }
 
-    /// One chunk of tiles at a time: transform the input tiles (channels in parallel), 16
-    /// GEMMs, transform back into the output planes (planes in parallel).
+    /// One chunk of whole tile rows at a time (at least `chunk` tiles, rounded up to rows):
+    /// transform the input tiles (channels in parallel), the 16 GEMMs (in parallel, one thread
+    /// each), transform back into the output planes (planes in parallel).
     fn run(&self, x: &[f32], (batch, h, w): (usize, usize, usize), chunk: usize) -> Vec<f32> {
         let (c_in, c_out, plane) = (self.c_in, self.c_out, h * w);
-        let tiles_w = w.div_ceil(2);
-        let per_image = h.div_ceil(2) * tiles_w;
-        let tiles = batch * per_image;
-        let chunk = chunk.clamp(1, tiles.max(1));
-        let (in_stride, out_stride) = (16 * chunk, 16 * chunk);
+        let (tiles_h, tiles_w) = (h.div_ceil(2), w.div_ceil(2));
+        let rows = batch * tiles_h;
+        let rows_per_chunk = chunk.div_ceil(tiles_w).clamp(1, rows.max(1));
+        let chunk = rows_per_chunk * tiles_w;
+        // v: (Cin, 16, chunk), so that a channel's transform writes one block; m: (16, Cout,
+        // chunk), so that each GEMM writes one block of its own.
+        let mut work = WORKSPACE.take();
+        let [v, m] = &mut work;
+        for (buf, len) in [(&mut *v, c_in * 16 * chunk), (&mut *m, 16 * c_out * chunk)] {
+            buf.resize(buf.len().max(len), 0.);
+        }
+        let (v, m) = (&mut v[..c_in * 16 * chunk], &mut m[..16 * c_out * chunk]);
         let mut out = vec![0f32; batch * c_out * plane];
-        let mut v = vec![0f32; c_in * in_stride];
-        let mut m = vec![0f32; c_out * out_stride];
-        // Tile p's top-left output pixel within its image.
-        let origin = |p: usize| {
-            let t = p % per_image;
-            (2 * (t / tiles_w), 2 * (t % tiles_w))
-        };
-        for p0 in (0..tiles).step_by(chunk) {
-            let n = chunk.min(tiles - p0);
-            v.par_chunks_mut(in_stride)
-                .enumerate()
-                .for_each(|(ci, vc)| {
-                    for (j, p) in (p0..p0 + n).enumerate() {
-                        let src = &x[((p / per_image) * c_in + ci) * plane..][..plane];
-                        let d = transform_input(load_tile(src, (h, w), origin(p)));
-                        for (k, d) in d.into_iter().enumerate() {
-                            vc[k * chunk + j] = d;
+        for r0 in (0..rows).step_by(rows_per_chunk) {
+            let r1 = (r0 + rows_per_chunk).min(rows);
+            let n = (r1 - r0) * tiles_w;
+            v.par_chunks_mut(16 * chunk).enumerate().for_each_init(
+                || RowScratch::new(tiles_w),
+                |rows_in, (ci, vc)| {
+                    for r in r0..r1 {
+                        let (b, ty) = (r / tiles_h, r % tiles_h);
+                        let src = &x[(b * c_in + ci) * plane..][..plane];
+                        rows_in.transform_input_row(src, (h, w), ty);
+                        let j0 = (r - r0) * tiles_w;
+                        for (k, t) in rows_in.t.chunks_exact(tiles_w).enumerate() {
+                            vc[k * chunk + j0..][..tiles_w].copy_from_slice(t);
                         }
                     }
+                },
+            );
+            m.par_chunks_mut(c_out * chunk)
+                .enumerate()
+                .for_each(|(k, mk)| {
+                    matmul(
+                        (mk, View::dense(0, c_out, n, chunk)),
+                        (&self.u, View::dense(k * c_out * c_in, c_out, c_in, c_in)),
+                        (v, View::dense(k * chunk, c_in, n, 16 * chunk)),
+                        false,
+                        Parallelism::None,
+                    );
                 });
-            for k in 0..16 {
-                matmul(
-                    (&mut m, View::dense(k * chunk, c_out, n, out_stride)),
-                    (&self.u, View::dense(k * c_out * c_in, c_out, c_in, c_in)),
-                    (&v, View::dense(k * chunk, c_in, n, in_stride)),
-                    false,
-                    gemm_threads(),
-                );
-            }
-            let (b0, b1) = (p0 / per_image, (p0 + n - 1) / per_image + 1);
+            let (b0, b1) = (r0 / tiles_h, (r1 - 1) / tiles_h + 1);
             out[b0 * c_out * plane..b1 * c_out * plane]
                 .par_chunks_mut(plane)
                 .enumerate()
-                .for_each(|(i, y)| {
-                    let (b, co) = (b0 + i / c_out, i % c_out);
-                    let mc = &m[co * out_stride..][..out_stride];
-                    let first = (b * per_image).max(p0);
-                    let last = ((b + 1) * per_image).min(p0 + n);
-                    for p in first..last {
-                        let j = p - p0;
-                        let tile = std::array::from_fn(|k| mc[k * chunk + j]);
-                        store_tile(y, (h, w), origin(p), transform_output(tile));
-                    }
-                });
+                .for_each_init(
+                    || RowScratch::new(tiles_w),
+                    |rows_out, (i, y)| {
+                        let (b, co) = (b0 + i / c_out, i % c_out);
+                        for r in (b * tiles_h).max(r0)..((b + 1) * tiles_h).min(r1) {
+                            let j0 = (r - r0) * tiles_w;
+                            for (k, t) in rows_out.t.chunks_exact_mut(tiles_w).enumerate() {
+                                t.copy_from_slice(&m[(k * c_out + co) * chunk + j0..][..tiles_w]);
+                            }
+                            rows_out.transform_output_row(y, (h, w), r % tiles_h);
+                        }
+                    },
+                );
         }
+        WORKSPACE.set(work);
         out
+    }
+}
+
+thread_local! {
+    /// The transformed inputs and the GEMMs' outputs of the last op run on this thread, kept
+    /// for the next: allocating them afresh costs a page fault per 4 KiB, which on narrow
+    /// layers at batch 1 took longer than the GEMMs. Taken out while in use, so that an op
+    /// started on this thread while another waits (work stealing) gets fresh buffers.
+    static WORKSPACE: Cell<[Vec<f32>; 2]> = const { Cell::new([Vec::new(), Vec::new()]) };
+}
+
+/// The transforms of one row of tiles at a time, as loops over the row's tiles (contiguous
+/// slices, which the compiler vectorises) instead of tile by tile: the scalar per-tile
+/// transforms cost more than Winograd saved on narrow layers. Buffers are reused across rows.
+struct RowScratch {
+    tiles_w: usize,
+    /// Per input row (4), its zero-padded columns split in two: `[0][t]` is padded column `2t`,
+    /// `[1][t]` column `2t + 1` (padded column `c` is image column `c - 1`); `tiles_w + 1` each.
+    d: [[Vec<f32>; 2]; 4],
+    /// `B^T d` down the columns, split the same way.
+    q: [[Vec<f32>; 2]; 4],
+    /// (16, tiles_w): element k = 4i + j of every tile's 4x4 transform, in or out.
+    t: Vec<f32>,
+    /// `A^T m` down the columns: `s[i][j][t]` for output row i and column j of tile t.
+    s: [[Vec<f32>; 4]; 2],
+}
+
+/// `B^T`'s rows applied to (a, b, c, d): `[1 0 -1 0], [0 1 1 0], [0 -1 1 0], [0 1 0 -1]`.
+#[inline(always)]
+fn bt(a: f32, b: f32, c: f32, d: f32) -> [f32; 4] {
+    [a - c, b + c, c - b, b - d]
+}
+
+/// `A^T`'s rows applied to (a, b, c, d): `[1 1 1 0], [0 1 -1 -1]`.
+#[inline(always)]
+fn at(a: f32, b: f32, c: f32, d: f32) -> [f32; 2] {
+    [a + b + c, b - c - d]
+}
+
+impl RowScratch {
+    fn new(tiles_w: usize) -> Self {
+        let v = |n: usize| vec![0f32; n];
+        Self {
+            tiles_w,
+            d: std::array::from_fn(|_| [v(tiles_w + 1), v(tiles_w + 1)]),
+            q: std::array::from_fn(|_| [v(tiles_w + 1), v(tiles_w + 1)]),
+            t: v(16 * tiles_w),
+            s: std::array::from_fn(|_| std::array::from_fn(|_| v(tiles_w))),
+        }
+    }
+
+    /// `B^T d B` of every 4x4 input tile of tile row `ty` of `src` (h, w), into `self.t`.
+    fn transform_input_row(&mut self, src: &[f32], (h, w): (usize, usize), ty: usize) {
+        let tw = self.tiles_w;
+        // Image rows 2ty - 1 .. 2ty + 2, zero outside. Image columns (2t, 2t + 1) are padded
+        // columns (2t + 1, 2t + 2).
+        for (r, [even, odd]) in self.d.iter_mut().enumerate() {
+            even.fill(0.);
+            odd.fill(0.);
+            let Some(y) = (2 * ty + r).checked_sub(1).filter(|&y| y < h) else {
+                continue;
+            };
+            let row = &src[y * w..][..w];
+            let pairs = row.chunks_exact(2);
+            if let [last] = pairs.remainder() {
+                odd[w / 2] = *last;
+            }
+            for ((pair, o), e) in pairs.zip(odd.iter_mut()).zip(even[1..].iter_mut()) {
+                *o = pair[0];
+                *e = pair[1];
+            }
+        }
+        for half in 0..2 {
+            let [q0, q1, q2, q3] = self.q.each_mut().map(|q| &mut q[half][..]);
+            let [d0, d1, d2, d3] = self.d.each_ref().map(|d| &d[half][..]);
+            for t in 0..=tw {
+                [q0[t], q1[t], q2[t], q3[t]] = bt(d0[t], d1[t], d2[t], d3[t]);
+            }
+        }
+        // Across each tile's padded columns 2t .. 2t + 3: (even[t], odd[t], even[t+1], odd[t+1]).
+        for (i, [even, odd]) in self.q.iter().enumerate() {
+            let (t0, rest) = self.t[4 * i * tw..(4 * i + 4) * tw].split_at_mut(tw);
+            let (t1, rest) = rest.split_at_mut(tw);
+            let (t2, t3) = rest.split_at_mut(tw);
+            for t in 0..tw {
+                [t0[t], t1[t], t2[t], t3[t]] = bt(even[t], odd[t], even[t + 1], odd[t + 1]);
+            }
+        }
+    }
+
+    /// `A^T m A` of every tile of tile row `ty` (its 4x4 products in `self.t`), written into
+    /// output rows `2ty` and `2ty + 1` of `dst` (h, w), dropping those past an odd edge.
+    fn transform_output_row(&mut self, dst: &mut [f32], (h, w): (usize, usize), ty: usize) {
+        let tw = self.tiles_w;
+        let m: [&[f32]; 16] = std::array::from_fn(|k| &self.t[k * tw..][..tw]);
+        let [s0, s1] = &mut self.s;
+        for j in 0..4 {
+            let (m0, m1, m2, m3) = (m[j], m[4 + j], m[8 + j], m[12 + j]);
+            for t in 0..tw {
+                [s0[j][t], s1[j][t]] = at(m0[t], m1[t], m2[t], m3[t]);
+            }
+        }
+        for (i, [c0, c1, c2, c3]) in self.s.iter().enumerate() {
+            let y = 2 * ty + i;
+            if y >= h {
+                break;
+            }
+            let row = &mut dst[y * w..][..w];
+            let mut pairs = row.chunks_exact_mut(2);
+            for (t, pair) in pairs.by_ref().enumerate() {
+                [pair[0], pair[1]] = at(c0[t], c1[t], c2[t], c3[t]);
+            }
+            if let [last] = pairs.into_remainder() {
+                *last = at(c0[tw - 1], c1[tw - 1], c2[tw - 1], c3[tw - 1])[0];
+            }
+        }
     }
 }
 
@@ -197,71 +326,42 @@ fn transform_weight(g: &[f64]) -> [f64; 16] {
     t
 }
 
-/// `B^T d B` for a row-major 4x4 tile, with `B^T = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`.
-fn transform_input(d: [f32; 16]) -> [f32; 16] {
-    let bt = |a: f32, b: f32, c: f32, d: f32| [a - c, b + c, c - b, b - d];
-    let mut r = [0f32; 16];
-    for j in 0..4 {
-        for (i, v) in bt(d[j], d[4 + j], d[8 + j], d[12 + j])
-            .into_iter()
-            .enumerate()
-        {
-            r[4 * i + j] = v;
-        }
-    }
-    let mut t = [0f32; 16];
-    for i in 0..4 {
-        let row = bt(r[4 * i], r[4 * i + 1], r[4 * i + 2], r[4 * i + 3]);
-        t[4 * i..4 * i + 4].copy_from_slice(&row);
-    }
-    t
-}
-
-/// `A^T m A` for a row-major 4x4 tile, with `A^T = [1 1 1 0; 0 1 -1 -1]`: the 2x2 outputs.
-fn transform_output(m: [f32; 16]) -> [f32; 4] {
-    let at = |a: f32, b: f32, c: f32, d: f32| [a + b + c, b - c - d];
-    let s: [[f32; 2]; 4] = std::array::from_fn(|j| at(m[j], m[4 + j], m[8 + j], m[12 + j]));
-    let [y00, y01] = at(s[0][0], s[1][0], s[2][0], s[3][0]);
-    let [y10, y11] = at(s[0][1], s[1][1], s[2][1], s[3][1]);
-    [y00, y01, y10, y11]
-}
-
-/// The 4x4 input tile whose top-left is `(y0 - 1, x0 - 1)` in `src` (h, w), zero outside.
-fn load_tile(src: &[f32], (h, w): (usize, usize), (y0, x0): (usize, usize)) -> [f32; 16] {
-    let mut d = [0f32; 16];
-    if y0 >= 1 && x0 >= 1 && y0 + 3 <= h && x0 + 3 <= w {
-        for (r, row) in d.chunks_exact_mut(4).enumerate() {
-            row.copy_from_slice(&src[(y0 - 1 + r) * w + x0 - 1..][..4]);
-        }
-        return d;
-    }
-    for r in 0..4 {
-        let Some(y) = (y0 + r).checked_sub(1).filter(|&y| y < h) else {
-            continue;
-        };
-        for c in 0..4 {
-            if let Some(x) = (x0 + c).checked_sub(1).filter(|&x| x < w) {
-                d[4 * r + c] = src[y * w + x];
-            }
-        }
-    }
-    d
-}
-
-/// Writes the 2x2 outputs at `(y0, x0)` of `dst` (h, w), dropping those past an odd edge.
-fn store_tile(dst: &mut [f32], (h, w): (usize, usize), (y0, x0): (usize, usize), o: [f32; 4]) {
-    for r in 0..2.min(h - y0) {
-        for c in 0..2.min(w - x0) {
-            dst[(y0 + r) * w + x0 + c] = o[2 * r + c];
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::test_support::{assert_close, values};
     use candle_core::Device;
+
+    // The per-tile transforms, written as the matrices read: the reference for the row-wise
+    // ones of `RowScratch`.
+    /// `B^T d B` for a row-major 4x4 tile, with `B^T = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`.
+    fn transform_input(d: [f32; 16]) -> [f32; 16] {
+        let bt = |a: f32, b: f32, c: f32, d: f32| [a - c, b + c, c - b, b - d];
+        let mut r = [0f32; 16];
+        for j in 0..4 {
+            for (i, v) in bt(d[j], d[4 + j], d[8 + j], d[12 + j])
+                .into_iter()
+                .enumerate()
+            {
+                r[4 * i + j] = v;
+            }
+        }
+        let mut t = [0f32; 16];
+        for i in 0..4 {
+            let row = bt(r[4 * i], r[4 * i + 1], r[4 * i + 2], r[4 * i + 3]);
+            t[4 * i..4 * i + 4].copy_from_slice(&row);
+        }
+        t
+    }
+
+    /// `A^T m A` for a row-major 4x4 tile, with `A^T = [1 1 1 0; 0 1 -1 -1]`: the 2x2 outputs.
+    fn transform_output(m: [f32; 16]) -> [f32; 4] {
+        let at = |a: f32, b: f32, c: f32, d: f32| [a + b + c, b - c - d];
+        let s: [[f32; 2]; 4] = std::array::from_fn(|j| at(m[j], m[4 + j], m[8 + j], m[12 + j]));
+        let [y00, y01] = at(s[0][0], s[1][0], s[2][0], s[3][0]);
+        let [y10, y11] = at(s[0][1], s[1][1], s[2][1], s[3][1]);
+        [y00, y01, y10, y11]
+    }
 
     /// Naive f64 correlation with zero padding 1, the independent reference.
     fn naive(
