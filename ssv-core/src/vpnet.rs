@@ -327,7 +327,11 @@ impl ViewpointNet {
     /// The inference graph: batch-invariant and without autograd (inputs must not need
     /// gradients). Same outputs as [`Self::forward`] on a batch of one.
     pub fn predict(&self, images: &Tensor) -> Result<VOutput> {
-        self.heads(&self.features(images)?)
+        // Called from outside the thread pool, each parallel op would hand its work to the
+        // pool and wait, two context switches per op, which at batch 1 cost a fifth of the
+        // pass (docs/performance.md); one hand-over for the whole pass instead. Inside a pool
+        // (`pool.install`) this runs in place.
+        rayon::scope(|_| self.heads(&self.features(images)?))
     }
 
     /// The backbone's feature vector (B, final_channels) of the inference graph, e.g. for a
