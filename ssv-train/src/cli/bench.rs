@@ -63,7 +63,7 @@ impl BenchArgs {
             )?)
         };
         let report = match pool {
-            None => run()?,
+            None => super::on_the_pool(run)?,
             Some(n) => rayon::ThreadPoolBuilder::new()
                 .num_threads(n)
                 .build()?

@@ -26,6 +26,15 @@ pub mod supervise;
 pub mod synth;
 pub mod train;
 
+/// Runs `work` on a worker of rayon's global pool. From `main`'s thread every parallel op
+/// would hand its work to the pool and wait for it, two context switches per op: a third of a
+/// one-thread `mini-16` step (docs/performance.md, "Threads"). On a worker the ops run in place.
+/// `work` itself must make the process's first `double_backward::enable` call (as
+/// `Trainer::new` does), so that the thread that latches candle's choice is the worker.
+pub(crate) fn on_the_pool<R: Send>(work: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| work())
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DeviceKind {
     Cpu,

@@ -47,21 +47,24 @@ impl SuperviseArgs {
             seed,
         } = self;
         let defaults = SupervisedConfig::default();
-        supervise(
-            &labeled,
-            &net.model()?,
-            &out,
-            SupervisedConfig {
-                batch_size: batch_size.unwrap_or(defaults.batch_size),
-                seed,
-                budget: Budget { steps, minutes },
-                adam: AdamConfig {
-                    lr: lr.unwrap_or(defaults.adam.lr),
-                    ..defaults.adam
+        let (model, device) = (net.model()?, net.device.open()?);
+        super::on_the_pool(|| {
+            supervise(
+                &labeled,
+                &model,
+                &out,
+                SupervisedConfig {
+                    batch_size: batch_size.unwrap_or(defaults.batch_size),
+                    seed,
+                    budget: Budget { steps, minutes },
+                    adam: AdamConfig {
+                        lr: lr.unwrap_or(defaults.adam.lr),
+                        ..defaults.adam
+                    },
                 },
-            },
-            &net.device.open()?,
-        )
+                &device,
+            )
+        })
     }
 }
 

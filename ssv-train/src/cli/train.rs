@@ -148,7 +148,7 @@ impl TrainArgs {
                 .num_threads(1)
                 .build()?
                 .install(|| anyhow::Ok(session::train(&options, &device, &stop)?))?,
-            _ => session::train(&options, &device, &stop)?,
+            _ => super::on_the_pool(|| anyhow::Ok(session::train(&options, &device, &stop)?))?,
         };
         let ckpt = summary
             .checkpoint
