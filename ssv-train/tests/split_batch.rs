@@ -255,6 +255,15 @@ fn a_non_finite_part_stops_the_step_before_any_update() {
 }
 
 #[test]
+fn a_config_that_augments_runs_unsplit() {
+    let mut config = TrainConfig::default();
+    config.adversarial.augment.translation = 0.125;
+    let mut t = Trainer::new(ModelConfig::tiny(), config, 1, &CPU).unwrap();
+    t.set_parts(2).unwrap();
+    assert_eq!(t.parts(), 1);
+}
+
+#[test]
 fn zero_parts_is_refused() {
     let mut t = Trainer::new(ModelConfig::tiny(), TrainConfig::default(), 1, &CPU).unwrap();
     assert!(t.set_parts(0).is_err());

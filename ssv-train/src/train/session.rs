@@ -159,6 +159,13 @@ pub fn train(options: &TrainOptions, device: &Device, stop: &AtomicBool) -> Resu
         }
     };
     trainer.set_parts(options.parts)?;
+    if options.parts > trainer.parts() {
+        eprintln!(
+            "--threads {}: this config augments the critic's images, whose draws span the whole \
+             batch, so each step runs the whole batch at once instead of in {} parts",
+            options.parts, options.parts
+        );
+    }
     run.write_config(&trainer)?;
     let resolution = trainer.model_config().v.resolution as u32;
     let folder = Arc::new(ImageFolder::open(&options.data, resolution)?);

@@ -379,9 +379,10 @@ impl Trainer {
         Ok(())
     }
 
-    /// The parts each step's batch is split into.
+    /// The parts each step's batch is split into: 1 when the config augments the critic's
+    /// images, whatever [`Self::set_parts`] asked for.
     pub fn parts(&self) -> usize {
-        self.split.as_ref().map_or(1, Split::parts)
+        self.active_split().map_or(1, Split::parts)
     }
 
     /// The split to run a step on, if any: augmentation draws per image from one stream
