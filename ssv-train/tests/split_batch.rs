@@ -5,10 +5,9 @@
 //! of S's triple batch only: each is covered by a config below. Leaving out the cross-part sum of the
 //! stddev statistic, or its gradient, fails them.
 //!
-//! At `mini-16` piecewise-linear activations make the gradient itself jump when rounding moves
-//! a pre-activation across zero, and the parts' kernels round differently from the whole
-//! batch's (they pick their algorithm by batch size). There the bound is the gradient's own
-//! sensitivity, measured alongside.
+//! The whole step runs on one thread, as each part does. At `mini-16` the gradients are so
+//! sensitive to the order of float sums that only the logged terms meet 1e-5 there; see the
+//! test for the bounds.
 
 use std::collections::BTreeMap;
 
@@ -69,20 +68,18 @@ enum Step {
 }
 
 /// Each network's gradient after one `step` from the same state, whole (`parts` 1) or split,
-/// read from Adam's first moments, which are exactly `(1 - beta1) g` after a first update. The
-/// real batch is scaled by `1 + perturb`. Also the logged terms.
+/// read from Adam's first moments, which are exactly `(1 - beta1) g` after a first update.
+/// Also the logged terms.
 fn one_step(
     model: &ModelConfig,
     config: &TrainConfig,
     parts: usize,
     step: Step,
-    perturb: f64,
 ) -> (BTreeMap<String, f64>, BTreeMap<String, Vec<f32>>) {
     let mut t = Trainer::new(model.clone(), config.clone(), 5, &CPU).unwrap();
     t.set_parts(parts).unwrap();
     assert_eq!(t.parts(), parts);
     let (real, mirrored) = batch(0, config.batch_size, model.v.resolution);
-    let real = real.affine(1.0 + perturb, 0.0).unwrap();
     let (_, terms) = match step {
         Step::V => t.v_step(&real, &mirrored).unwrap(),
         Step::S => t.s_step(config.batch_size).unwrap(),
@@ -120,8 +117,14 @@ fn assert_split_matches(
     step: Step,
     (terms_tolerance, tolerance): (f64, f32),
 ) {
-    let (terms_a, a) = one_step(model, config, 1, step, 0.0);
-    let (terms_b, b) = one_step(model, config, parts, step, 0.0);
+    // The whole step on one thread, as each part runs: how many threads a kernel shares its
+    // sums among changes their rounding, and at `mini-16` the gradients amplify it.
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let (terms_a, a) = one_thread.install(|| one_step(model, config, 1, step));
+    let (terms_b, b) = one_step(model, config, parts, step);
     assert_eq!(
         terms_a.keys().collect::<Vec<_>>(),
         terms_b.keys().collect::<Vec<_>>()
@@ -192,32 +195,20 @@ fn more_parts_than_rows_use_fewer_parts() {
     assert_both_steps_match(with_batch(TrainConfig::default(), 4), 4);
 }
 
-/// At `mini-16`, the reproduction's preset. On AVX2 machines the V step without L_imc matched
-/// to 1e-5, with L_imc within twice the gradient's measured sensitivity to the images, and the
-/// S step to 1e-3. On AVX-512 the split moves the logged L_dis by 4e-5 (relative) and the
-/// gradients by 9.4e-4 (V, with or without L_imc) and 3.4e-3 (S) of their largest elements,
-/// which a perturbation of the images by a part in a million does not explain; the cause is
-/// open (docs/performance.md, "One run on several cores"), so these bounds are the AVX-512
-/// measurements with headroom. The `tiny` tests above hold every CPU to 1e-5.
+/// At `mini-16`, the reproduction's preset: the logged terms to 1e-5, as at `tiny`. Its
+/// gradients are much more sensitive to rounding: the whole step on two threads differs from
+/// the whole step on one by about 1.6e-4 (V) and 2.7e-3 (S) of their largest elements, where
+/// the split matches the one-thread step to about 1.1e-5 (V) and 6.3e-4 (S) (AVX-512;
+/// docs/performance.md, "One run on several cores"). The bounds are those with headroom.
 #[test]
 fn the_reproduction_preset_matches() {
     let model = ModelConfig::preset("mini-16").unwrap();
     let config = with_batch(Recipe::Faces.config(), 8);
-    assert_split_matches(&model, &config, 2, Step::S, (1e-4, 5e-3));
+    assert_split_matches(&model, &config, 2, Step::V, (1e-5, 5e-5));
+    assert_split_matches(&model, &config, 2, Step::S, (1e-5, 2e-3));
     let mut no_imc = config.clone();
     no_imc.losses.imc = false;
-    assert_split_matches(&model, &no_imc, 2, Step::V, (1e-4, 2e-3));
-
-    let (_, whole) = one_step(&model, &config, 1, Step::V, 0.0);
-    let (_, moved) = one_step(&model, &config, 1, Step::V, 1e-6);
-    let sensitivity = relative_difference(&whole, &moved);
-    assert_split_matches(
-        &model,
-        &config,
-        2,
-        Step::V,
-        (1e-4, (2.0 * sensitivity).max(2e-3)),
-    );
+    assert_split_matches(&model, &no_imc, 2, Step::V, (1e-5, 5e-5));
 }
 
 #[test]
@@ -230,6 +221,7 @@ fn an_augmenting_config_runs_unsplit_and_identically() {
     let mut whole = Trainer::new(ModelConfig::tiny(), config.clone(), 2, &CPU).unwrap();
     let mut split = Trainer::new(ModelConfig::tiny(), config, 2, &CPU).unwrap();
     split.set_parts(2).unwrap();
+    assert_eq!(split.parts(), 1);
     assert_eq!(steps(&mut whole, 2), steps(&mut split, 2));
     assert_eq!(tensors(&whole), tensors(&split));
 }
@@ -252,15 +244,6 @@ fn a_non_finite_part_stops_the_step_before_any_update() {
     }
     assert_eq!(t.step_count(), 0);
     assert_eq!(tensors(&t), before);
-}
-
-#[test]
-fn a_config_that_augments_runs_unsplit() {
-    let mut config = TrainConfig::default();
-    config.adversarial.augment.translation = 0.125;
-    let mut t = Trainer::new(ModelConfig::tiny(), config, 1, &CPU).unwrap();
-    t.set_parts(2).unwrap();
-    assert_eq!(t.parts(), 1);
 }
 
 #[test]

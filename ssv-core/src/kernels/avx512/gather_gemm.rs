@@ -190,7 +190,9 @@ fn rows_pass<const ROWS: usize, const VECS: usize>(
 
 /// ROWS x (16 VECS) outputs at `out` (row stride n): per stream step, VECS loads of `b`
 /// (row stride n) and ROWS broadcasts of the gathered source. With `accumulate` the tile adds
-/// onto what `out` holds (a later block of the stream).
+/// its block's sum onto what `out` holds (a later block of the stream). Each block starts
+/// from zero rather than from `out`: a weight gradient's stream is every position of the
+/// batch, and one running sum over all of it loses precision as the sum grows.
 ///
 /// # Safety
 ///
@@ -208,13 +210,6 @@ unsafe fn tile<const ROWS: usize, const VECS: usize>(
     accumulate: bool,
 ) {
     let mut acc = [[_mm512_setzero_ps(); VECS]; ROWS];
-    if accumulate {
-        for (r, acc) in acc.iter_mut().enumerate() {
-            for (v, a) in acc.iter_mut().enumerate() {
-                *a = _mm512_loadu_ps(out.add(r * n + 16 * v));
-            }
-        }
-    }
     let p: [*const f32; ROWS] = std::array::from_fn(|r| src.add(fixed[r]));
     for (s, &o) in stream.iter().enumerate() {
         let bp = b.add(s * n);
@@ -228,7 +223,12 @@ unsafe fn tile<const ROWS: usize, const VECS: usize>(
     }
     for (r, acc) in acc.iter().enumerate() {
         for (v, &a) in acc.iter().enumerate() {
-            _mm512_storeu_ps(out.add(r * n + 16 * v), a);
+            let o = out.add(r * n + 16 * v);
+            let a = match accumulate {
+                true => _mm512_add_ps(_mm512_loadu_ps(o), a),
+                false => a,
+            };
+            _mm512_storeu_ps(o, a);
         }
     }
 }

@@ -133,6 +133,34 @@ fn f32_gradients_match_the_f64_explicit_path() {
     }
 }
 
+/// A weight gradient sums over every position of the batch: 16 images of 32x32 here, 16,384
+/// terms per weight (on gather_gemm with AVX-512). Summed in blocks of the stream it is within
+/// 3.5e-7 of the largest element; one running sum over the whole stream drifted to 4.1e-6.
+#[test]
+fn long_weight_gradient_sums_keep_float_accuracy() {
+    let (b, ci, co, h) = (16, 16, 32, 32);
+    let (x0, w0, r0) = (
+        values(b * ci * h * h, 7),
+        values(co * ci * 9, 8),
+        values(b * co * h * h, 9),
+    );
+    let grad = |dtype: DType, threads: usize| {
+        let x = tensor(&x0, &[b, ci, h, h]).to_dtype(dtype).unwrap();
+        let w = Var::from_tensor(&tensor(&w0, &[co, ci, 3, 3]).to_dtype(dtype).unwrap()).unwrap();
+        let r = tensor(&r0, &[b, co, h, h]).to_dtype(dtype).unwrap();
+        let g = in_pool(threads, || {
+            conv2d(&x, &w, 1)?.mul(&r)?.sum_all()?.backward()
+        })
+        .unwrap();
+        flat(g.get(&w).unwrap())
+    };
+    let want = grad(DType::F64, 1);
+    for threads in [1, 2] {
+        let what = format!("dw, {threads} thread(s)");
+        assert_close(&grad(DType::F32, threads), &want, 1.5e-6, &what);
+    }
+}
+
 #[test]
 fn strided_inputs_are_accepted() {
     let x = tensor(&values(2 * 3 * 4 * 5, 1), &[2, 3, 5, 4])
