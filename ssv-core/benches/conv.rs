@@ -4,7 +4,7 @@
 //! alike. Prints medians of the repeats.
 //!
 //! `cargo bench -p ssv-core --bench conv [-- SECTION...]`, sections: `gemm`, `layers`, `algo`,
-//! `batch16`, `train`, `wgrad`, `wgrad-official`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
+//! `batch16`, `train`, `train-mini16` (batch 8 and 4), `wgrad`, `wgrad-official`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
 //! (all of them by default), `net1` (`net` at batch 1).
 
 use candle_core::{Device, Result, Tensor, Var};
@@ -46,6 +46,20 @@ const SMALL: [Layer; 11] = [
     (256, 256, 3, 1, 8),
     (257, 256, 3, 1, 4),
     (256, 256, 4, 0, 4),
+];
+
+/// The `mini-16` preset's V (32 px): stem 16, blocks 32, 64, 128, final 128. A training step
+/// split over two cores runs these on 4 images per part, the whole step on 8.
+const MINI16: [Layer; 9] = [
+    (3, 16, 1, 0, 32),
+    (16, 32, 3, 1, 32),
+    (32, 32, 3, 1, 32),
+    (32, 64, 3, 1, 16),
+    (64, 64, 3, 1, 16),
+    (64, 128, 3, 1, 8),
+    (128, 128, 3, 1, 8),
+    (129, 128, 3, 1, 4),
+    (128, 128, 4, 0, 4),
 ];
 
 fn macs(&(ci, co, k, p, h): &Layer) -> f64 {
@@ -574,6 +588,10 @@ fn main() -> Result<()> {
     if run("train") {
         train_table("small V", &SMALL, 8)?;
         train_table("small S, 3D convs as stacked 2D", &SMALL_S3D, 8 * 16)?;
+    }
+    if run("train-mini16") {
+        train_table("mini-16 V", &MINI16, 8)?;
+        train_table("mini-16 V", &MINI16, 4)?;
     }
     if run("wgrad") {
         wgrad_table("small V", &SMALL, 9)?;
