@@ -4,11 +4,12 @@
 //! trilinear x2 as one custom op vs the same stencils composed from candle ops; and
 //! rotate_volume's fused kernel vs its composition of candle ops, at S's sizes.
 //!
-//! `cargo bench -p ssv-core --bench layers3d [-- conv3d|trilinear|rotate|s-layers]`: medians
+//! `cargo bench -p ssv-core --bench layers3d [-- conv3d|trilinear|rotate|s-layers|s-layers-mini16]`: medians
 //! of alternating repeats; the backward is timed on its own, on a graph built once.
 //! `s-layers` times the forward, input gradient and weight gradient of each of the `small`
 //! preset's 3D convolutions at batch 8 on their own, the figures that
-//! `scripts/torch_yardstick.py --layers` gives for PyTorch.
+//! `scripts/torch_yardstick.py --layers` gives for PyTorch; `s-layers-mini16` the same for
+//! `mini-16` at batch 8 and 4 (a training step split over two cores runs parts of 4).
 
 use std::time::Instant;
 
@@ -133,12 +134,28 @@ const SMALL_S_CONV3D: [(usize, usize, usize); 7] = [
     (16, 16, 16),
 ];
 
-fn bench_s_layers(dev: &Device) -> Result<()> {
-    let b = 8;
-    println!("small S's conv3d layers, batch {b}, k 3, pad 1: ms (GFLOP/s), each part alone");
+/// S's 3D convolutions in the `mini-16` preset, (Cin, Cout, side): the blocks', then the two
+/// after the rotation.
+const MINI16_S_CONV3D: [(usize, usize, usize); 7] = [
+    (64, 64, 4),
+    (64, 32, 8),
+    (32, 32, 8),
+    (32, 8, 16),
+    (8, 8, 16),
+    (8, 8, 16),
+    (8, 8, 16),
+];
+
+fn bench_s_layers(
+    dev: &Device,
+    preset: &str,
+    layers: &[(usize, usize, usize)],
+    b: usize,
+) -> Result<()> {
+    println!("{preset} S's conv3d layers, batch {b}, k 3, pad 1: ms (GFLOP/s), each part alone");
     println!("| Cin->Cout @side | forward | input grad | weight grad |");
     println!("|---|---|---|---|");
-    for (ci, co, n) in SMALL_S_CONV3D {
+    for &(ci, co, n) in layers {
         let x = Tensor::randn(0f32, 1., (b, ci, n, n, n), dev)?;
         let w = Tensor::randn(0f32, 0.05, (co, ci, 3, 3, 3), dev)?;
         let (xv, wv) = (Var::from_tensor(&x)?, Var::from_tensor(&w)?);
@@ -217,7 +234,12 @@ fn main() -> Result<()> {
         bench_rotate(&dev)?;
     }
     if run("s-layers") {
-        bench_s_layers(&dev)?;
+        bench_s_layers(&dev, "small", &SMALL_S_CONV3D, 8)?;
+    }
+    if run("s-layers-mini16") {
+        for b in [8, 4] {
+            bench_s_layers(&dev, "mini-16", &MINI16_S_CONV3D, b)?;
+        }
     }
     Ok(())
 }
