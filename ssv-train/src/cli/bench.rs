@@ -62,13 +62,7 @@ impl BenchArgs {
                 &device,
             )?)
         };
-        let report = match pool {
-            None => super::on_the_pool(run)?,
-            Some(n) => rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()?
-                .install(run)?,
-        };
+        let report = super::on_a_pool(pool, run)?;
         if json {
             println!("{}", serde_json::to_string(&report)?);
         } else {

@@ -35,6 +35,21 @@ pub(crate) fn on_the_pool<R: Send>(work: impl FnOnce() -> R + Send) -> R {
     rayon::scope(|_| work())
 }
 
+/// Runs `work` on a pool of its own with `threads` threads, or with `None` on the global pool
+/// as [`on_the_pool`] does.
+pub(crate) fn on_a_pool<R: Send>(
+    threads: Option<usize>,
+    work: impl FnOnce() -> Result<R> + Send,
+) -> Result<R> {
+    match threads {
+        None => on_the_pool(work),
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()?
+            .install(work),
+    }
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DeviceKind {
     Cpu,

@@ -142,14 +142,10 @@ impl TrainArgs {
             parts: threads.map_or(1, |n| n as usize),
         };
         let device = device.open()?;
-        let summary = match threads {
-            // One part on a pool of one thread, so that the kernels run serially too.
-            Some(1) => rayon::ThreadPoolBuilder::new()
-                .num_threads(1)
-                .build()?
-                .install(|| anyhow::Ok(session::train(&options, &device, &stop)?))?,
-            _ => super::on_the_pool(|| anyhow::Ok(session::train(&options, &device, &stop)?))?,
-        };
+        // One part on a pool of one thread, so that the kernels run serially too; otherwise
+        // the global pool (the parts of a split run have pools of their own).
+        let pool = threads.filter(|&n| n == 1).map(|_| 1);
+        let summary = super::on_a_pool(pool, || Ok(session::train(&options, &device, &stop)?))?;
         let ckpt = summary
             .checkpoint
             .as_ref()
