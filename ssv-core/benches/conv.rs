@@ -7,6 +7,8 @@
 //! `batch16`, `train`, `train-mini16` (batch 8 and 4), `wgrad`, `wgrad-official`, `backward`, `fused`, `cpu` (CPU time per official layer, batch 1 and 16), `net`
 //! (all of them by default), `net1` (`net` at batch 1).
 
+mod support;
+
 use candle_core::{Device, Result, Tensor, Var};
 use ssv_core::kernels::conv2d::{conv2d, conv2d_with_algo, Conv2dAlgo};
 use ssv_core::kernels::fused::instance_norm_leaky_relu;
@@ -554,6 +556,7 @@ fn cpu_table(title: &str, layers: &[Layer], batch: usize) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    support::keep_freed_memory();
     let args: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| !a.starts_with('-'))

@@ -11,6 +11,8 @@
 //! `scripts/torch_yardstick.py --layers` gives for PyTorch; `s-layers-mini16` the same for
 //! `mini-16` at batch 8 and 4 (a training step split over two cores runs parts of 4).
 
+mod support;
+
 use std::time::Instant;
 
 use candle_core::{Device, Result, Tensor, Var};
@@ -221,6 +223,7 @@ fn bench_rotate(dev: &Device) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    support::keep_freed_memory();
     let dev = Device::Cpu;
     let only = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let run = |name: &str| only.as_deref().is_none_or(|o| o == name);
