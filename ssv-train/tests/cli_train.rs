@@ -538,6 +538,32 @@ fn bench_and_train_split_over_threads() {
     let out = ssv_train(&["bench", "--preset", "tiny", "--no-split"]);
     assert!(!out.status.success(), "--no-split needs --threads");
 
+    // --paired: the split iteration against the whole one on one thread, pair by pair.
+    let report = bench_tiny(&["--threads", "2", "--only-iteration", "--paired"]);
+    let pairs = &report["against_one_thread"];
+    assert_eq!(pairs["pairs"].as_u64(), Some(1), "{report}");
+    for key in ["one_thread_median_s", "split_median_s", "speedup"] {
+        assert!(
+            pairs[key].as_f64().is_some_and(|v| v > 0.0),
+            "{key}: {report}"
+        );
+    }
+    assert_eq!(pairs["split_median_s"], report["iteration"]["median_s"]);
+    let speedup =
+        pairs["one_thread_median_s"].as_f64().unwrap() / pairs["split_median_s"].as_f64().unwrap();
+    assert!(
+        (pairs["speedup"].as_f64().unwrap() - speedup).abs() < 1e-9,
+        "one pair: its own ratio"
+    );
+    for bad in [
+        &["--paired"][..],
+        &["--paired", "--threads", "1"],
+        &["--paired", "--threads", "2", "--no-split"],
+    ] {
+        let out = ssv_train(&[&["bench", "--preset", "tiny"][..], bad].concat());
+        assert!(!out.status.success(), "{bad:?} must be refused");
+    }
+
     // The same run whole and in two parts: the same first losses, to rounding (later steps
     // follow Adam's first update, which rounding can move either way for a near-zero gradient).
     let tmp = tempfile::tempdir().unwrap();

@@ -4,6 +4,8 @@ use anyhow::Result;
 use clap::Args;
 use std::process::ExitCode;
 
+use ssv_train::bench::BenchOptions;
+
 use super::NetArgs;
 
 /// Time a full SSV iteration and its parts on random data
@@ -29,6 +31,10 @@ pub struct BenchArgs {
     /// Time the whole iteration only, not its parts
     #[arg(long)]
     pub only_iteration: bool,
+    /// With --threads N (N >= 2): also time the whole iteration on one thread, alternating
+    /// with the split one step by step in this process, and report the speed-up per pair
+    #[arg(long, requires = "threads", conflicts_with = "no_split")]
+    pub paired: bool,
     /// JSON instead of a table
     #[arg(long)]
     pub json: bool,
@@ -43,8 +49,14 @@ impl BenchArgs {
             threads,
             no_split,
             only_iteration,
+            paired,
             json,
         } = self;
+        if paired && threads.is_some_and(|n| n < 2) {
+            anyhow::bail!(
+                "--paired compares a split iteration with a whole one: give --threads 2 or more"
+            );
+        }
         let device = net.device.open()?;
         let model = net.model()?;
         let (pool, parts) = match (threads, no_split) {
@@ -53,14 +65,14 @@ impl BenchArgs {
             (Some(n), false) => (Some(1), n as usize),
         };
         let run = || -> Result<_> {
-            Ok(ssv_train::bench::bench(
-                model.clone(),
+            let options = BenchOptions {
                 batch_size,
                 repeats,
                 parts,
                 only_iteration,
-                &device,
-            )?)
+                paired,
+            };
+            Ok(ssv_train::bench::bench(model.clone(), options, &device)?)
         };
         let report = super::on_a_pool(pool, run)?;
         if json {
@@ -92,6 +104,18 @@ impl BenchArgs {
                 println!(
                     "{name:<22} {:>10.3} {:>10.3} {:>10.0}",
                     t.median_s, t.min_s, t.peak_mib
+                );
+            }
+            if let Some(p) = &report.against_one_thread {
+                println!(
+                    "against one thread, {} pairs of steps: {:.3} s whole, {:.3} s split, \
+                     speed-up {:.2}x (median of the pairs; {:.2}-{:.2})",
+                    p.pairs,
+                    p.one_thread_median_s,
+                    p.split_median_s,
+                    p.speedup,
+                    p.speedup_min,
+                    p.speedup_max
                 );
             }
             println!("{:.1} real images/s", report.images_per_s);

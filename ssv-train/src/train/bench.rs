@@ -46,7 +46,41 @@ pub struct BenchReport {
     /// The whole S step: triple batch and flip images (about 1.33 B), V frozen, Adam, EMA.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub s_step: Option<PartTiming>,
+    /// With `paired`: the split iteration against the whole one on one core, step by step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub against_one_thread: Option<Scaling>,
     pub images_per_s: f64,
+}
+
+/// A split iteration timed against the whole one on one thread, in pairs of adjacent steps
+/// of one process, so that a host that speeds up or slows down moves both alike.
+#[derive(Debug, Clone, Serialize)]
+pub struct Scaling {
+    pub pairs: usize,
+    /// The whole iteration on one thread.
+    pub one_thread_median_s: f64,
+    /// The same iteration in the report's parts (its `iteration`).
+    pub split_median_s: f64,
+    /// Median of the pairs' ratios, one-thread time over split time.
+    pub speedup: f64,
+    pub speedup_min: f64,
+    pub speedup_max: f64,
+}
+
+/// What [`bench`] times, besides the model.
+#[derive(Debug, Clone, Copy)]
+pub struct BenchOptions {
+    pub batch_size: usize,
+    /// Timed repeats of each part, after one warm-up.
+    pub repeats: usize,
+    /// Parts the iteration's batch is split into (1: whole).
+    pub parts: usize,
+    /// Only the whole iteration, not its parts.
+    pub only_iteration: bool,
+    /// With `parts` > 1, each split iteration follows or precedes a whole one on the
+    /// current pool (one thread when run as `--threads N`), in alternating order: the
+    /// speed-up per pair of steps ([`Scaling`]).
+    pub paired: bool,
 }
 
 /// Peak resident set size since the last [`reset_peak_rss`] (Linux; 0 elsewhere).
@@ -84,14 +118,14 @@ fn time(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<PartTiming>
 /// Times each part `repeats` times (after one warm-up) with random weights and images. The
 /// iteration runs its batch in `parts` parts ([`Trainer::set_parts`]); the parts below it
 /// always run whole, on the current rayon pool, and are left out with `only_iteration`.
-pub fn bench(
-    model: ModelConfig,
-    batch_size: usize,
-    repeats: usize,
-    parts: usize,
-    only_iteration: bool,
-    device: &Device,
-) -> Result<BenchReport> {
+pub fn bench(model: ModelConfig, options: BenchOptions, device: &Device) -> Result<BenchReport> {
+    let BenchOptions {
+        batch_size,
+        repeats,
+        parts,
+        only_iteration,
+        paired,
+    } = options;
     let config = TrainConfig {
         batch_size,
         ..TrainConfig::default()
@@ -103,7 +137,16 @@ pub fn bench(
     let mirrored = losses::flip_horizontal(&real)?;
     let repeats = repeats.max(1);
 
-    let iteration = time(repeats, || trainer.step(&real, &mirrored).map(|_| ()))?;
+    let (iteration, against_one_thread) = match paired && parts > 1 {
+        false => (
+            time(repeats, || trainer.step(&real, &mirrored).map(|_| ()))?,
+            None,
+        ),
+        true => {
+            let (split, scaling) = time_paired(&mut trainer, parts, repeats, &real, &mirrored)?;
+            (split, Some(scaling))
+        }
+    };
 
     let parts_timed = match only_iteration {
         true => None,
@@ -137,7 +180,63 @@ pub fn bench(
         gradient_penalty,
         s_forward_backward,
         s_step,
+        against_one_thread,
     })
+}
+
+/// `repeats` pairs of iterations, one whole and one in `parts` parts, the whole one first in
+/// every other pair; leaves the trainer split.
+fn time_paired(
+    trainer: &mut Trainer,
+    parts: usize,
+    repeats: usize,
+    real: &Tensor,
+    mirrored: &Tensor,
+) -> Result<(PartTiming, Scaling)> {
+    let mut step = |n: usize| -> Result<f64> {
+        trainer.set_parts(n)?;
+        let t0 = Instant::now();
+        trainer.step(real, mirrored)?;
+        Ok(t0.elapsed().as_secs_f64())
+    };
+    step(1)?; // warm-up of both
+    step(parts)?;
+    reset_peak_rss();
+    let (mut whole, mut split, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..repeats {
+        let (w, s) = match r % 2 {
+            0 => {
+                let w = step(1)?;
+                (w, step(parts)?)
+            }
+            _ => {
+                let s = step(parts)?;
+                (step(1)?, s)
+            }
+        };
+        whole.push(w);
+        split.push(s);
+        ratios.push(w / s);
+    }
+    trainer.set_parts(parts)?;
+    for v in [&mut whole, &mut split, &mut ratios] {
+        v.sort_by(f64::total_cmp);
+    }
+    // Upper medians, as `time` reports them.
+    let timing = PartTiming {
+        median_s: split[repeats / 2],
+        min_s: split[0],
+        peak_mib: peak_rss_mib(),
+    };
+    let scaling = Scaling {
+        pairs: repeats,
+        one_thread_median_s: whole[repeats / 2],
+        split_median_s: timing.median_s,
+        speedup: ratios[repeats / 2],
+        speedup_min: ratios[0],
+        speedup_max: ratios[repeats - 1],
+    };
+    Ok((timing, scaling))
 }
 
 /// V forward+backward, the gradient penalty, S forward+backward and the S step, each timed.
