@@ -330,8 +330,12 @@ impl ViewpointNet {
         // Called from outside the thread pool, each parallel op would hand its work to the
         // pool and wait, two context switches per op, which at batch 1 cost a fifth of the
         // pass (docs/performance.md); one hand-over for the whole pass instead. Inside a pool
-        // (`pool.install`) this runs in place.
-        rayon::scope(|_| self.heads(&self.features(images)?))
+        // (`pool.install`) this runs in place. The pool's other threads stay awake for the
+        // pass: between ops they would fall asleep and be woken a dozen times per image.
+        rayon::scope(|scope| {
+            let _awake = crate::kernels::awake::keep_pool_awake(scope);
+            self.heads(&self.features(images)?)
+        })
     }
 
     /// The backbone's feature vector (B, final_channels) of the inference graph, e.g. for a

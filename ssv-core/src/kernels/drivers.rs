@@ -27,6 +27,27 @@ pub(crate) enum Path {
 /// two layouts change places on V's shapes (docs/performance.md).
 pub(crate) const EXPLICIT_MAX_COLUMNS: usize = 1024;
 
+/// Input channels up to which an unpadded 1x1 convolution runs as [`pointwise_from_few`].
+const FEW_CHANNELS: usize = 4;
+
+/// An unpadded 1x1 convolution as `y[b, o] = sum_i w[o, i] x[b, i]` over whole rows of
+/// pixels, each (image, output channel) row a task.
+fn pointwise_from_few<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    let spatial = g.h * g.w;
+    let mut y = vec![T::from_f64(0.); g.batch * g.c_out * spatial];
+    y.par_chunks_mut(spatial.max(1))
+        .enumerate()
+        .for_each(|(row, y)| {
+            let (b, o) = (row / g.c_out, row % g.c_out);
+            for i in 0..g.c_in {
+                let wi = w[o * g.c_in + i];
+                let xi = &x[(b * g.c_in + i) * spatial..][..spatial];
+                y.iter_mut().zip(xi).for_each(|(y, &x)| *y += wi * x);
+            }
+        });
+    y
+}
+
 pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
     let (spatial, k) = (g.ho() * g.wo(), g.c_in * g.taps());
     let pad = (g.pad as isize, g.pad as isize);
@@ -43,6 +64,11 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
             let rhs = (&col[..], View::dense(0, k, n, n));
             matmul(dst, lhs, rhs, false, gemm_threads());
             swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned()
+        }
+        // V's stem: a pointwise conv from the 3 colour channels is a few multiply-adds per
+        // output, where gemm, packing for a deep reduction, would spend several times that.
+        Path::Implicit if g.taps() == 1 && g.pad == 0 && g.c_in <= FEW_CHANNELS => {
+            pointwise_from_few(g, x, w)
         }
         Path::Implicit => {
             let wt = tap_major(g, w);

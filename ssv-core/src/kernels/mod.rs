@@ -3,9 +3,10 @@
 //! penalty needs. Other devices and dtypes fall back to candle's own ops.
 //!
 //! From the bottom up (no file uses one above it):
-//! - `elem`, `geom`, `gemm`, `flag`, [`bias`], [`composed`]: the element types, a
-//!   convolution's sizes, the GEMM wrapper, scoped thread-local switches, the bias ops, and
-//!   the composed forms of the fused ops (their definition and fallback);
+//! - `elem`, `geom`, `gemm`, `flag`, [`awake`], [`bias`], [`composed`]: the element types, a
+//!   convolution's sizes, the GEMM wrapper, scoped thread-local switches, a pool kept awake
+//!   through a pass, the bias ops, and the composed forms of the fused ops (their definition
+//!   and fallback);
 //! - `layout`, `im2col`, `implicit`, `avx512` (the direct and gathered-GEMM kernels),
 //!   [`winograd`]: the ways a convolution is laid out as arithmetic;
 //! - `drivers`: forward, input gradient and weight gradient of a 2D convolution on them;
@@ -14,6 +15,7 @@
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+pub mod awake;
 pub mod bias;
 pub mod composed;
 pub mod conv2d;

@@ -114,10 +114,12 @@ fn tiles<const ROWS: usize, const VECS: usize>(
     }
     let threads = rayon::current_num_threads().max(1);
     let mut out = if stream.len() >= 2 * rows && threads > 1 {
-        // A long stream (the weight gradient's positions): each thread takes a share of it
-        // for every row, and the partial sums are added. Shares of the rows would each
-        // re-read all of `b` and of the source, from memory once they outgrow the caches.
-        let share = stream.len().div_ceil(threads).div_ceil(STREAM) * STREAM;
+        // A long stream (the weight gradient's positions, or a small map's taps): each
+        // thread takes an equal share of it for every row, and the partial sums are added.
+        // Shares of the rows would each re-read all of `b` and of the source, from memory
+        // once they outgrow the caches. (Shares rounded up to whole blocks would leave
+        // most of a short stream to one thread: 512 of 576 taps at 16x16.)
+        let share = stream.len().div_ceil(threads);
         let partials: Vec<Vec<f32>> = stream
             .par_chunks(share)
             .enumerate()
