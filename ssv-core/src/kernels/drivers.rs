@@ -48,6 +48,28 @@ fn pointwise_from_few<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     y
 }
 
+/// Output positions over the batch up to which the explicit path takes one dot product per
+/// output instead of a GEMM.
+const FEW_COLUMNS: usize = 4;
+
+/// `sum_i a[i] b[i]` in 16 running sums, which the compiler keeps in vector registers.
+fn dot<T: Elem>(a: &[T], b: &[T]) -> T {
+    let zero = T::from_f64(0.);
+    let mut lanes = [zero; 16];
+    let (a16, b16) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail = a16
+        .remainder()
+        .iter()
+        .zip(b16.remainder())
+        .fold(zero, |s, (&x, &y)| s + x * y);
+    for (a, b) in a16.zip(b16) {
+        for ((l, &x), &y) in lanes.iter_mut().zip(a).zip(b) {
+            *l += x * y;
+        }
+    }
+    lanes.iter().fold(tail, |s, &l| s + l)
+}
+
 pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
     let (spatial, k) = (g.ho() * g.wo(), g.c_in * g.taps());
     let pad = (g.pad as isize, g.pad as isize);
@@ -56,6 +78,23 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
         // Small maps: gather_gemm fills its vectors with output channels where gemm would
         // pack an im2col copy of every tap.
         Path::Explicit if gathers::<T>(g) => T::forward_gathered(g, x, w),
+        // V's final 4x4 convolution: one output position per image, so each output is the
+        // dot product of a weight row with the image's column, which gemm computes on one
+        // thread.
+        Path::Explicit if g.batch * spatial <= FEW_COLUMNS => {
+            let n = g.batch * spatial;
+            let col = swap_outer(&im2col(g, x), (k, n, 1)).into_owned();
+            let mut y = vec![T::from_f64(0.); g.c_out * n];
+            y.par_chunks_mut(n * 8).enumerate().for_each(|(t, y)| {
+                for (r, y) in y.chunks_exact_mut(n).enumerate() {
+                    let w = &w[(t * 8 + r) * k..][..k];
+                    for (y, col) in y.iter_mut().zip(col.chunks_exact(k)) {
+                        *y = dot(w, col);
+                    }
+                }
+            });
+            swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned()
+        }
         Path::Explicit => {
             let n = g.batch * spatial;
             let (col, mut y) = (im2col(g, x), vec![T::from_f64(0.); g.c_out * n]);

@@ -55,6 +55,30 @@ fn forward_matches_naive_loops() {
 }
 
 #[test]
+fn one_position_convolutions_match_naive_loops() {
+    // A kernel as large as the map (V's final convolution, 4x4 over 4x4): one output per
+    // image, which the explicit path computes as dot products (up to 4 over the batch), 16
+    // lanes and a tail (35 * 9 = 315 taps: 19 lanes' worth and 11); 8 images take gemm.
+    let ci = 35;
+    for k in [3, 4] {
+        for (co, b, threads) in [(4, 1, 1), (32, 1, 2), (13, 3, 2), (32, 8, 2)] {
+            let x = values(b * ci * k * k, 7);
+            let wt = values(co * ci * k * k, 8);
+            let (want, shape) = naive_conv(&x, [b, ci, k, k], &wt, [co, ci, k, k], 0);
+            for dtype in [DType::F64, DType::F32] {
+                let xt = tensor(&x, &[b, ci, k, k]).to_dtype(dtype).unwrap();
+                let w = tensor(&wt, &[co, ci, k, k]).to_dtype(dtype).unwrap();
+                let y = in_pool(threads, || conv2d(&xt, &w, 0)).unwrap();
+                let what = format!("{dtype:?} {ci}->{co} {k}x{k} B{b} t{threads}");
+                assert_eq!(y.dims(), shape, "{what}");
+                let rtol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
+                assert_close(&flat(&y), &want, rtol, &what);
+            }
+        }
+    }
+}
+
+#[test]
 fn direct_forward_matches_naive_loops_across_slabs_chunks_and_row_blocks() {
     // 260 * 9 source rows: two slabs; 10 output channels: a partial block of rows; a
     // 20x20 map: several chunks of positions, shared out at B = 1, per image at B = 2.
