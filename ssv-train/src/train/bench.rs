@@ -79,7 +79,8 @@ pub struct BenchOptions {
     pub only_iteration: bool,
     /// With `parts` > 1, each split iteration follows or precedes a whole one on the
     /// current pool (one thread when run as `--threads N`), in alternating order: the
-    /// speed-up per pair of steps ([`Scaling`]).
+    /// speed-up per pair of steps ([`Scaling`]). The report's `iteration` is then the split
+    /// steps timed between whole ones, and its peak memory covers both kinds.
     pub paired: bool,
 }
 
