@@ -108,12 +108,18 @@ fn time(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<PartTiming>
         f()?;
         times.push(t0.elapsed().as_secs_f64());
     }
+    Ok(summarise(&mut times))
+}
+
+/// The upper median and the minimum of `times` (sorted in place), with the peak memory since
+/// the last [`reset_peak_rss`].
+fn summarise(times: &mut [f64]) -> PartTiming {
     times.sort_by(f64::total_cmp);
-    Ok(PartTiming {
+    PartTiming {
         median_s: times[times.len() / 2],
         min_s: times[0],
         peak_mib: peak_rss_mib(),
-    })
+    }
 }
 
 /// Times each part `repeats` times (after one warm-up) with random weights and images. The
@@ -220,19 +226,13 @@ fn time_paired(
         ratios.push(w / s);
     }
     trainer.set_parts(parts)?;
-    for v in [&mut whole, &mut split, &mut ratios] {
-        v.sort_by(f64::total_cmp);
-    }
-    // Upper medians, as `time` reports them.
-    let timing = PartTiming {
-        median_s: split[repeats / 2],
-        min_s: split[0],
-        peak_mib: peak_rss_mib(),
-    };
+    let timing = summarise(&mut split);
+    ratios.sort_by(f64::total_cmp);
     let scaling = Scaling {
         pairs: repeats,
-        one_thread_median_s: whole[repeats / 2],
+        one_thread_median_s: summarise(&mut whole).median_s,
         split_median_s: timing.median_s,
+        // The upper median, as for the times.
         speedup: ratios[repeats / 2],
         speedup_min: ratios[0],
         speedup_max: ratios[repeats - 1],
