@@ -52,6 +52,10 @@ fn pointwise_from_few<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
 /// output instead of a GEMM.
 const FEW_COLUMNS: usize = 4;
 
+/// Output channels per task of the explicit path's narrow GEMM: two of its 24-row blocks, a
+/// few tasks per thread on V's 256 and 512 channels.
+const NARROW_ROWS: usize = 48;
+
 /// `sum_i a[i] b[i]` in 16 running sums, which the compiler keeps in vector registers.
 fn dot<T: Elem>(a: &[T], b: &[T]) -> T {
     let zero = T::from_f64(0.);
@@ -93,6 +97,22 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
                     }
                 }
             });
+            swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned()
+        }
+        // V's 3x3 convolution at 4x4 at batch 1-4: gemm would read the large weight several
+        // times over for a product this narrow; the narrow GEMM reads it once, in row blocks
+        // shared among the threads.
+        Path::Explicit if T::multiplies_narrow(g.batch * spatial) => {
+            let n = g.batch * spatial;
+            let (col, mut y) = (im2col(g, x), vec![T::from_f64(0.); g.c_out * n]);
+            y.par_chunks_mut(NARROW_ROWS * n)
+                .enumerate()
+                .for_each(|(t, y)| {
+                    let rows = y.len() / n;
+                    let dst = (y, View::dense(0, rows, n, n));
+                    let lhs = (w, View::dense(t * NARROW_ROWS * k, rows, k, k));
+                    T::narrow_gemm(dst, lhs, (&col[..], View::dense(0, k, n, n)));
+                });
             swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned()
         }
         Path::Explicit => {

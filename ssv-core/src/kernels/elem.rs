@@ -3,6 +3,7 @@
 
 use candle_core::WithDType;
 
+use super::gemm::View;
 use super::geom::Geom;
 
 /// The element types gemm runs on.
@@ -29,6 +30,17 @@ pub(crate) trait Elem: WithDType {
         _parallel: bool,
     ) {
         unreachable!("no direct kernel")
+    }
+
+    /// Whether [`Elem::narrow_gemm`] takes a right operand of `cols` columns on this CPU.
+    fn multiplies_narrow(_cols: usize) -> bool {
+        false
+    }
+
+    /// `dst = lhs * rhs` on one thread, vectorised over `rhs`'s few columns, where
+    /// [`Elem::multiplies_narrow`].
+    fn narrow_gemm(_dst: (&mut [Self], View), _lhs: (&[Self], View), _rhs: (&[Self], View)) {
+        unreachable!("no narrow gemm")
     }
 
     /// Whether `gather_gemm` runs this type's convolutions with `c_out` output channels on

@@ -24,6 +24,7 @@ use rayon::prelude::*;
 
 use gemm::Parallelism;
 
+use super::elem::Elem;
 use super::gemm::{matmul, View};
 
 /// Transformed-input and GEMM-output buffers are sized for this many floats per chunk of
@@ -133,12 +134,10 @@ impl Winograd3x3 {
             m.par_chunks_mut(c_out * chunk)
                 .enumerate()
                 .for_each(|(k, mk)| {
-                    matmul(
+                    product(
                         (mk, View::dense(0, c_out, n, chunk)),
                         (&self.u, View::dense(k * c_out * c_in, c_out, c_in, c_in)),
                         (v, View::dense(k * chunk, c_in, n, 16 * chunk)),
-                        false,
-                        Parallelism::None,
                     );
                 });
             let (b0, b1) = (r0 / tiles_h, (r1 - 1) / tiles_h + 1);
@@ -161,6 +160,15 @@ impl Winograd3x3 {
         }
         WORKSPACE.set(work);
         out
+    }
+}
+
+/// One of the 16 GEMMs, on one thread: by the narrow GEMM when the chunk has few tiles (batch
+/// 1 on small maps) and the CPU has one, else by gemm.
+fn product(dst: (&mut [f32], View), lhs: (&[f32], View), rhs: (&[f32], View)) {
+    match f32::multiplies_narrow(rhs.1.cols) {
+        true => f32::narrow_gemm(dst, lhs, rhs),
+        false => matmul(dst, lhs, rhs, false, Parallelism::None),
     }
 }
 

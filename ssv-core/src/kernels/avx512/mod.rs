@@ -1,12 +1,15 @@
 //! The AVX-512 kernels (f32, x86-64; each checks the CPU at run time): the direct convolution
-//! and its weight gradient, and `gather_gemm`, which vectorises over output channels. Binding
+//! and its weight gradient, `gather_gemm`, which vectorises over output channels, and
+//! `narrow_gemm`, which vectorises over a narrow right operand's columns. Binding
 //! them to f32's [`Elem`] hooks is what makes the drivers use them.
 
 pub(crate) mod direct;
 pub(crate) mod gather_gemm;
 mod gathered;
+pub(crate) mod narrow_gemm;
 
 use super::elem::Elem;
+use super::gemm::View;
 use super::geom::Geom;
 
 impl Elem for f32 {
@@ -28,6 +31,14 @@ impl Elem for f32 {
         parallel: bool,
     ) {
         direct::correlate(src, offsets, packed, shape, dst, dst_rs, parallel)
+    }
+
+    fn multiplies_narrow(cols: usize) -> bool {
+        narrow_gemm::supports(cols)
+    }
+
+    fn narrow_gemm(dst: (&mut [f32], View), lhs: (&[f32], View), rhs: (&[f32], View)) {
+        narrow_gemm::narrow_gemm(dst, lhs, rhs)
     }
 
     fn gathers(c_out: usize) -> bool {

@@ -79,6 +79,28 @@ fn one_position_convolutions_match_naive_loops() {
 }
 
 #[test]
+fn small_map_convolutions_match_naive_loops() {
+    // V's 3x3 convolution of a 4x4 map: at batch 1 its 16 positions take the narrow GEMM (f32
+    // on AVX-512) in tasks of 48 output channels, here a whole task and a part; at batch 2
+    // gemm.
+    let (ci, co, k) = (21, 56, 4);
+    for (b, threads) in [(1, 1), (1, 2), (2, 2)] {
+        let x = values(b * ci * k * k, 9);
+        let wt = values(co * ci * 9, 10);
+        let (want, shape) = naive_conv(&x, [b, ci, k, k], &wt, [co, ci, 3, 3], 1);
+        for dtype in [DType::F64, DType::F32] {
+            let xt = tensor(&x, &[b, ci, k, k]).to_dtype(dtype).unwrap();
+            let w = tensor(&wt, &[co, ci, 3, 3]).to_dtype(dtype).unwrap();
+            let y = in_pool(threads, || conv2d(&xt, &w, 1)).unwrap();
+            let what = format!("{dtype:?} B{b} t{threads}");
+            assert_eq!(y.dims(), shape, "{what}");
+            let rtol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
+            assert_close(&flat(&y), &want, rtol, &what);
+        }
+    }
+}
+
+#[test]
 fn direct_forward_matches_naive_loops_across_slabs_chunks_and_row_blocks() {
     // 260 * 9 source rows: two slabs; 10 output channels: a partial block of rows; a
     // 20x20 map: several chunks of positions, shared out at B = 1, per image at B = 2.
