@@ -27,6 +27,26 @@ pub(crate) enum Path {
 /// two layouts change places on V's shapes (docs/performance.md).
 pub(crate) const EXPLICIT_MAX_COLUMNS: usize = 1024;
 
+/// The path [`Conv2dAlgo::Auto`] takes for a convolution.
+pub(crate) fn auto_path<T: Elem>(g: &Geom) -> Path {
+    // A 1x1 unpadded conv already is one GEMM on the input as it lies.
+    let pointwise = g.taps() == 1 && g.pad == 0;
+    if !pointwise && g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_COLUMNS {
+        Path::Explicit
+    } else if !pointwise && T::has_direct() {
+        // Large maps: the direct kernel reads the padded image in place, where gemm would
+        // pack each tap's shifted copy of it first.
+        Path::Direct
+    } else {
+        Path::Implicit
+    }
+}
+
+/// Whether the forward pass on [`Conv2dAlgo::Auto`] runs on `gather_gemm`.
+pub(crate) fn auto_forward_gathers<T: Elem>(g: &Geom) -> bool {
+    auto_path::<T>(g) == Path::Explicit && gathers::<T>(g)
+}
+
 /// Input channels up to which an unpadded 1x1 convolution runs as [`pointwise_from_few`].
 const FEW_CHANNELS: usize = 4;
 
@@ -81,7 +101,7 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
     match path {
         // Small maps: gather_gemm fills its vectors with output channels where gemm would
         // pack an im2col copy of every tap.
-        Path::Explicit if gathers::<T>(g) => T::forward_gathered(g, x, w),
+        Path::Explicit if gathers::<T>(g) => T::forward_gathered(g, x, &T::gathered_weight(g, w)),
         // V's final 4x4 convolution: one output position per image, so each output is the
         // dot product of a weight row with the image's column, which gemm computes on one
         // thread.

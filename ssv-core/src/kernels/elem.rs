@@ -49,8 +49,14 @@ pub(crate) trait Elem: WithDType {
         false
     }
 
-    /// The forward pass on `gather_gemm` ([`forward_gathered`]), where [`Elem::gathers`].
-    fn forward_gathered(_g: &Geom, _x: &[Self], _w: &[Self]) -> Vec<Self> {
+    /// The weight (Cout, Cin kh kw) laid out for [`Elem::forward_gathered`] (transposed).
+    fn gathered_weight(_g: &Geom, _w: &[Self]) -> Vec<Self> {
+        unreachable!("no gather_gemm")
+    }
+
+    /// The forward pass on `gather_gemm` ([`forward_gathered`]), where [`Elem::gathers`], on
+    /// the weight from [`Elem::gathered_weight`].
+    fn forward_gathered(_g: &Geom, _x: &[Self], _wt: &[Self]) -> Vec<Self> {
         unreachable!("no gather_gemm")
     }
 

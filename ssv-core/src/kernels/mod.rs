@@ -10,8 +10,8 @@
 //! - `layout`, `im2col`, `implicit`, `avx512` (the direct and gathered-GEMM kernels),
 //!   [`winograd`]: the ways a convolution is laid out as arithmetic;
 //! - `drivers`: forward, input gradient and weight gradient of a 2D convolution on them;
-//! - `partials`, [`conv2d`], `direct3d`, [`conv3d`], [`fused`]: the custom ops and the
-//!   functions the layers call.
+//! - `partials`, [`conv2d`], [`gathered_conv2d`], `direct3d`, [`conv3d`], [`fused`]: the
+//!   custom ops and the functions the layers call.
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
@@ -26,6 +26,7 @@ mod drivers;
 mod elem;
 mod flag;
 pub mod fused;
+pub mod gathered_conv2d;
 mod gemm;
 mod geom;
 mod im2col;

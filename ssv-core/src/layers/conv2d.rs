@@ -2,11 +2,14 @@
 //! (docs/method.md, "Networks"; the convolutions of supplementary Tables 4 and 5). The
 //! convolution itself is [`crate::kernels::conv2d`].
 
+use std::sync::OnceLock;
+
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::kernels::conv2d::{conv2d, conv2d_with_bias, scaled_conv2d, scaled_conv2d_with_bias};
 use crate::kernels::fused::instance_norm_leaky_relu;
+use crate::kernels::gathered_conv2d::GatheredConv2d;
 use crate::kernels::winograd::{self, Winograd3x3};
 
 /// Conv with equalized learning rate: the stored weight is N(0, 1) and is multiplied by
@@ -75,6 +78,7 @@ impl EqualConv2d {
             bias: self.bias.detach(),
             padding: self.padding,
             winograd: None,
+            gathered: OnceLock::new(),
         })
     }
 }
@@ -100,6 +104,9 @@ pub struct FoldedConv2d {
     padding: usize,
     /// Set by [`FoldedConv2d::with_winograd`].
     winograd: Option<Winograd3x3>,
+    /// The weight in the gathered GEMM's layout, made on the first call that takes that path
+    /// (only V's smaller maps do), and kept for the next.
+    gathered: OnceLock<GatheredConv2d>,
 }
 
 impl FoldedConv2d {
@@ -122,6 +129,19 @@ impl FoldedConv2d {
     pub fn conv(&self, xs: &Tensor) -> Result<Tensor> {
         match &self.winograd {
             Some(w) if w.accepts(xs) => w.forward(xs),
+            _ if GatheredConv2d::takes(xs, &self.weight, self.padding) => {
+                let gathered = match self.gathered.get() {
+                    Some(g) => g,
+                    // Two calls racing here both build it; one is kept, both are right.
+                    None => {
+                        let _ = self
+                            .gathered
+                            .set(GatheredConv2d::new(&self.weight, self.padding)?);
+                        self.gathered.get().expect("just set")
+                    }
+                };
+                gathered.forward(xs)
+            }
             _ => conv2d(xs, &self.weight, self.padding),
         }
     }

@@ -18,11 +18,11 @@ pub(crate) fn weight_grad(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {
 }
 
 /// The forward pass on `gather_gemm`: every output position of the batch by every (Cin, kh,
-/// kw) tap offset.
-pub(crate) fn forward(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
+/// kw) tap offset, with `wt` the weight transposed to (Cin kh kw, Cout).
+pub(crate) fn forward(g: &Geom, x: &[f32], wt: &[f32]) -> Vec<f32> {
+    assert_eq!(wt.len(), g.c_out * g.c_in * g.taps(), "gathered weight");
     let (src, offsets, bases) = gathered_operands(g, x);
-    let wt = gather_gemm::transposed(w, g.c_out, g.c_in * g.taps(), 1.);
-    gather_gemm::convolve(&src, &offsets, &bases, &wt, g.c_out, g.ho() * g.wo())
+    gather_gemm::convolve(&src, &offsets, &bases, wt, g.c_out, g.ho() * g.wo())
 }
 
 /// `gather_gemm`'s operands for a convolution of `x`: the zero-padded batch, image after

@@ -45,8 +45,12 @@ impl Elem for f32 {
         gather_gemm::supports(c_out)
     }
 
-    fn forward_gathered(g: &Geom, x: &[f32], w: &[f32]) -> Vec<f32> {
-        gathered::forward(g, x, w)
+    fn gathered_weight(g: &Geom, w: &[f32]) -> Vec<f32> {
+        gather_gemm::transposed(w, g.c_out, g.c_in * g.taps(), 1.)
+    }
+
+    fn forward_gathered(g: &Geom, x: &[f32], wt: &[f32]) -> Vec<f32> {
+        gathered::forward(g, x, wt)
     }
 
     fn weight_grad_gathered(g: &Geom, x: &[f32], grad: &[f32]) -> Vec<f32> {

@@ -20,7 +20,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 use super::bias::add_in_place;
-use super::drivers::{forward_cpu, input_grad_cpu, weight_grad_cpu, Path, EXPLICIT_MAX_COLUMNS};
+use super::drivers::{auto_path, forward_cpu, input_grad_cpu, weight_grad_cpu, Path};
 use super::elem::Elem;
 use super::geom::Geom;
 use super::partials::{biased_backward, Kind};
@@ -169,19 +169,7 @@ impl ConvOp {
 
     fn path<T: Elem>(&self, g: &Geom) -> Path {
         match self.algo {
-            Conv2dAlgo::Auto => {
-                // A 1x1 unpadded conv already is one GEMM on the input as it lies.
-                let pointwise = g.taps() == 1 && g.pad == 0;
-                if !pointwise && g.batch * g.ho() * g.wo() <= EXPLICIT_MAX_COLUMNS {
-                    Path::Explicit
-                } else if !pointwise && T::has_direct() {
-                    // Large maps: the direct kernel reads the padded image in place, where
-                    // gemm would pack each tap's shifted copy of it first.
-                    Path::Direct
-                } else {
-                    Path::Implicit
-                }
-            }
+            Conv2dAlgo::Auto => auto_path::<T>(g),
             Conv2dAlgo::Explicit => Path::Explicit,
             Conv2dAlgo::Implicit => Path::Implicit,
             Conv2dAlgo::Direct if T::has_direct() => Path::Direct,
