@@ -119,7 +119,7 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
             });
             swap_outer(&y, (g.c_out, g.batch, spatial)).into_owned()
         }
-        // V's 3x3 convolution at 4x4 at batch 1-4: gemm would read the large weight several
+        // V's 3x3 convolution of a 4x4 map at batch 1: gemm would read the large weight several
         // times over for a product this narrow; the narrow GEMM reads it once, in row blocks
         // shared among the threads.
         Path::Explicit if T::multiplies_narrow(g.batch * spatial) => {

@@ -3,9 +3,10 @@
 //! 32x32 and below at small batches).
 //!
 //! `conv2d` transposes the weight on every call that takes the gathered path (see
-//! `drivers::forward_cpu`), which at batch 1 cost 7-15% of those layers' time; a frozen V
-//! serves thousands of calls with one weight. The result is the same op on the same kernel,
-//! so it equals `conv2d`'s exactly.
+//! `drivers::forward_cpu`), a pass over the weight that at batch 1 costs a noticeable part of
+//! those layers' time (docs/performance.md, "Batch 1 on one core"); a frozen V serves
+//! thousands of calls with one weight. The result is the same op on the same kernel, so it
+//! equals `conv2d`'s exactly.
 
 use std::sync::Arc;
 

@@ -96,7 +96,8 @@ impl super::ConvBeforeNorm for EqualConv2d {
 }
 
 /// An [`EqualConv2d`] frozen for inference (see [`EqualConv2d::folded`]); not differentiable
-/// with respect to its parameters.
+/// with respect to its parameters, and [`Self::conv`] (Winograd, the gathered layout) not with
+/// respect to its input either.
 #[derive(Debug, Clone)]
 pub struct FoldedConv2d {
     weight: Tensor,
@@ -125,7 +126,8 @@ impl FoldedConv2d {
         Ok(self)
     }
 
-    /// The convolution without the bias, by Winograd where it is set up and pays off.
+    /// The convolution without the bias: by Winograd where it is set up and pays off, else on
+    /// the weight kept in the gathered GEMM's layout where `conv2d` would take that path.
     pub fn conv(&self, xs: &Tensor) -> Result<Tensor> {
         match &self.winograd {
             Some(w) if w.accepts(xs) => w.forward(xs),
@@ -185,6 +187,27 @@ mod tests {
     use crate::test_support::{assert_close, finite_diff, flat, naive_conv, tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    #[test]
+    fn folded_conv_keeps_the_gathered_weight_and_matches_conv2d() {
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+        let folded = EqualConv2d::new(16, 32, 3, 1, vb)
+            .unwrap()
+            .folded()
+            .unwrap();
+        let x = tensor(&values(16 * 8 * 8, 4), &[1, 16, 8, 8])
+            .to_dtype(DType::F32)
+            .unwrap();
+        let want = flat(&conv2d(&x, folded.weight(), 1).unwrap());
+        // The first call builds the gathered copy where the CPU has the kernel; the second
+        // reads it.
+        for call in 0..2 {
+            assert_close(&flat(&folded.conv(&x).unwrap()), &want, 1e-6, "folded conv");
+            let gathers = GatheredConv2d::takes(&x, folded.weight(), 1);
+            assert_eq!(folded.gathered.get().is_some(), gathers, "call {call}");
+        }
+    }
 
     #[test]
     fn equal_conv_scales_names_and_folds() {

@@ -48,10 +48,10 @@ pub(crate) fn narrow_gemm(dst: (&mut [f32], View), lhs: (&[f32], View), rhs: (&[
             r.as_ptr().wrapping_add(rv.offset),
         );
         let strides = (dv.rs, lv.rs, lv.cs, rv.rs);
-        // SAFETY: AVX-512F is present (asserted through `supports`). The block's rows i0.. of
-        // dst and lhs lie inside the checked views: rows below m, reduction steps below k, and
-        // only the mask's columns (below n) loaded or stored. dst is borrowed mutably, so no
-        // other thread writes it.
+        // SAFETY: AVX-512F is present (asserted above). The block's ROWS <= m - i0 rows (by the
+        // match) of dst and lhs lie inside the checked views: rows below m, reduction steps
+        // below k, and only the mask's columns (below n) loaded or stored. dst is borrowed
+        // mutably, so no other thread writes it.
         i0 += unsafe {
             match m - i0 {
                 24.. => block_rows::<24>(block, strides, k, mask),
@@ -107,13 +107,18 @@ mod tests {
     use super::*;
     use crate::test_support::values;
 
-    /// Against a plain triple loop in f64, on views with row strides wider than their rows, so
-    /// that a read or write outside a view (or a dropped tail row or column) shows.
+    /// Against a plain triple loop in f64, on views that start inside their slices and have
+    /// row strides wider than their rows, with a guard row before and after the output, so
+    /// that a read or write outside a view (or a dropped tail row or column) shows; the left
+    /// operand row-major and, as a transposed view, column-major.
     #[test]
     fn products_match_naive_loops() {
         if !is_x86_feature_detected!("avx512f") {
+            assert!(!supports(1));
             return;
         }
+        let values =
+            |len, seed| -> Vec<f32> { values(len, seed).into_iter().map(|v| v as f32).collect() };
         for (m, n, k) in [
             (256, 16, 128),
             (37, 5, 3),
@@ -122,31 +127,40 @@ mod tests {
             (50, 16, 2313),
             (1, 1, 1),
         ] {
-            let (lda, ldb, ldc) = (k + 3, n + 5, n + 2);
-            let values = |len, seed| values(len, seed).into_iter().map(|v| v as f32);
-            let a: Vec<f32> = values(m * lda, 1).collect();
-            let b: Vec<f32> = values(k * ldb, 2).collect();
-            let mut c = vec![f32::NAN; m * ldc];
-            narrow_gemm(
-                (&mut c, View::dense(0, m, n, ldc)),
-                (&a, View::dense(0, m, k, lda)),
-                (&b, View::dense(0, k, n, ldb)),
-            );
-            for i in 0..m {
-                for j in 0..ldc {
-                    let got = c[i * ldc + j];
-                    if j >= n {
-                        assert!(got.is_nan(), "{m}x{n}x{k}: wrote outside at ({i}, {j})");
-                        continue;
+            for transposed in [false, true] {
+                let (a, lhs) = match transposed {
+                    false => (values(2 + m * (k + 3), 1), View::dense(2, m, k, k + 3)),
+                    true => (values(2 + k * (m + 1), 1), View::dense(2, k, m, m + 1).t()),
+                };
+                let (ldb, ldc) = (n + 5, n + 2);
+                let b = values(3 + k * ldb, 2);
+                let mut c = vec![f32::NAN; (m + 2) * ldc];
+                narrow_gemm(
+                    (&mut c, View::dense(ldc, m, n, ldc)),
+                    (&a, lhs),
+                    (&b, View::dense(3, k, n, ldb)),
+                );
+                let what = format!("{m}x{n}x{k}, transposed lhs {transposed}");
+                for (row, c) in c.chunks_exact(ldc).enumerate() {
+                    for (j, &got) in c.iter().enumerate() {
+                        if !(1..=m).contains(&row) || j >= n {
+                            assert!(got.is_nan(), "{what}: wrote outside at ({row}, {j})");
+                            continue;
+                        }
+                        let i = row - 1;
+                        let terms = (0..k).map(|p| {
+                            a[lhs.offset + i * lhs.rs + p * lhs.cs] as f64
+                                * b[3 + p * ldb + j] as f64
+                        });
+                        let (want, size) =
+                            terms.fold((0., 0.), |(s, z), t: f64| (s + t, z + t.abs()));
+                        // f32 rounding grows with the terms' magnitudes; a lost term (typically
+                        // 0.1-0.3) would be hundreds of times this.
+                        assert!(
+                            (got as f64 - want).abs() <= 1e-6 * (1. + size),
+                            "{what} at ({i}, {j}): {got} against {want}"
+                        );
                     }
-                    let terms = (0..k).map(|p| a[i * lda + p] as f64 * b[p * ldb + j] as f64);
-                    let (want, size) = terms.fold((0., 0.), |(s, z), t| (s + t, z + t.abs()));
-                    // f32 rounding grows with the terms' magnitudes; a lost term (typically
-                    // 0.1-0.3) would be hundreds of times this.
-                    assert!(
-                        (got as f64 - want).abs() <= 1e-6 * (1. + size),
-                        "{m}x{n}x{k} at ({i}, {j}): {got} against {want}"
-                    );
                 }
             }
         }
