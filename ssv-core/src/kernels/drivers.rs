@@ -76,24 +76,6 @@ const FEW_COLUMNS: usize = 4;
 /// few tasks per thread on V's 256 and 512 channels.
 const NARROW_ROWS: usize = 48;
 
-/// `sum_i a[i] b[i]` in 16 running sums, which the compiler keeps in vector registers.
-fn dot<T: Elem>(a: &[T], b: &[T]) -> T {
-    let zero = T::from_f64(0.);
-    let mut lanes = [zero; 16];
-    let (a16, b16) = (a.chunks_exact(16), b.chunks_exact(16));
-    let tail = a16
-        .remainder()
-        .iter()
-        .zip(b16.remainder())
-        .fold(zero, |s, (&x, &y)| s + x * y);
-    for (a, b) in a16.zip(b16) {
-        for ((l, &x), &y) in lanes.iter_mut().zip(a).zip(b) {
-            *l += x * y;
-        }
-    }
-    lanes.iter().fold(tail, |s, &l| s + l)
-}
-
 pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Vec<T> {
     let (spatial, k) = (g.ho() * g.wo(), g.c_in * g.taps());
     let pad = (g.pad as isize, g.pad as isize);
@@ -113,7 +95,7 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
                 for (r, y) in y.chunks_exact_mut(n).enumerate() {
                     let w = &w[(t * 8 + r) * k..][..k];
                     for (y, col) in y.iter_mut().zip(col.chunks_exact(k)) {
-                        *y = dot(w, col);
+                        *y = T::dot(w, col);
                     }
                 }
             });

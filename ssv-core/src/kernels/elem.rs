@@ -32,6 +32,11 @@ pub(crate) trait Elem: WithDType {
         unreachable!("no direct kernel")
     }
 
+    /// `sum_i a[i] b[i]` over the shorter of the two.
+    fn dot(a: &[Self], b: &[Self]) -> Self {
+        portable_dot(a, b)
+    }
+
     /// Whether [`Elem::narrow_gemm`] takes a right operand of `cols` columns on this CPU.
     fn multiplies_narrow(_cols: usize) -> bool {
         false
@@ -86,3 +91,21 @@ impl Elem for f64 {}
 /// Without x86-64 there are no AVX-512 kernels: f32 takes the generic paths.
 #[cfg(not(target_arch = "x86_64"))]
 impl Elem for f32 {}
+
+/// `sum_i a[i] b[i]` in 16 running sums, which the compiler keeps in vector registers.
+pub(crate) fn portable_dot<T: Elem>(a: &[T], b: &[T]) -> T {
+    let zero = T::from_f64(0.);
+    let mut lanes = [zero; 16];
+    let (a16, b16) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail = a16
+        .remainder()
+        .iter()
+        .zip(b16.remainder())
+        .fold(zero, |s, (&x, &y)| s + x * y);
+    for (a, b) in a16.zip(b16) {
+        for ((l, &x), &y) in lanes.iter_mut().zip(a).zip(b) {
+            *l += x * y;
+        }
+    }
+    lanes.iter().fold(tail, |s, &l| s + l)
+}

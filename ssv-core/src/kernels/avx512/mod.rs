@@ -4,11 +4,12 @@
 //! them to f32's [`Elem`] hooks is what makes the drivers use them.
 
 pub(crate) mod direct;
+mod dot;
 pub(crate) mod gather_gemm;
 mod gathered;
 pub(crate) mod narrow_gemm;
 
-use super::elem::Elem;
+use super::elem::{portable_dot, Elem};
 use super::gemm::View;
 use super::geom::Geom;
 
@@ -31,6 +32,13 @@ impl Elem for f32 {
         parallel: bool,
     ) {
         direct::correlate(src, offsets, packed, shape, dst, dst_rs, parallel)
+    }
+
+    fn dot(a: &[f32], b: &[f32]) -> f32 {
+        match dot::supports() {
+            true => dot::dot(a, b),
+            false => portable_dot(a, b),
+        }
     }
 
     fn multiplies_narrow(cols: usize) -> bool {
