@@ -41,6 +41,24 @@ impl View {
     }
 }
 
+/// Panics unless the views make a product `dst = lhs * rhs` and each lies inside its slice (of
+/// the length given): the check that keeps a raw kernel's reads and writes in bounds.
+pub(crate) fn check_product(
+    what: &str,
+    (d, dv): (usize, View),
+    (l, lv): (usize, View),
+    (r, rv): (usize, View),
+) {
+    assert!(
+        dv.rows == lv.rows && lv.cols == rv.rows && rv.cols == dv.cols,
+        "{what} shapes {dv:?} {lv:?} {rv:?}"
+    );
+    assert!(
+        dv.fits(d) && lv.fits(l) && rv.fits(r),
+        "{what} view out of bounds"
+    );
+}
+
 /// `dst = lhs * rhs`, or `dst += lhs * rhs` when `accumulate`. Each view is checked against its
 /// slice, which is what keeps the raw gemm call in bounds.
 pub(crate) fn matmul<T: Elem>(
@@ -51,14 +69,7 @@ pub(crate) fn matmul<T: Elem>(
     par: Parallelism,
 ) {
     let ((d, dv), (l, lv), (r, rv)) = (dst, lhs, rhs);
-    assert!(
-        dv.rows == lv.rows && lv.cols == rv.rows && rv.cols == dv.cols,
-        "gemm shapes {dv:?} {lv:?} {rv:?}"
-    );
-    assert!(
-        dv.fits(d.len()) && lv.fits(l.len()) && rv.fits(r.len()),
-        "gemm view out of bounds"
-    );
+    check_product("gemm", (d.len(), dv), (l.len(), lv), (r.len(), rv));
     let (one, zero) = (T::from_f64(1.), T::from_f64(0.));
     // SAFETY: all three views lie inside their slices (checked above), `dst` is borrowed
     // mutably and so overlaps neither operand, and `Elem` admits only f32 and f64.

@@ -1,7 +1,7 @@
 //! The AVX-512 kernels (f32, x86-64; each checks the CPU at run time): the direct convolution
-//! and its weight gradient, `gather_gemm`, which vectorises over output channels, and
-//! `narrow_gemm`, which vectorises over a narrow right operand's columns. Binding
-//! them to f32's [`Elem`] hooks is what makes the drivers use them.
+//! and its weight gradient, `gather_gemm`, which vectorises over output channels,
+//! `narrow_gemm`, which vectorises over a narrow right operand's columns, and a dot product.
+//! Binding them to f32's [`Elem`] hooks is what makes the drivers use them.
 
 pub(crate) mod direct;
 mod dot;

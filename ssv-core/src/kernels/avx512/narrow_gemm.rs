@@ -7,7 +7,7 @@
 
 use std::arch::x86_64::*;
 
-use crate::kernels::gemm::View;
+use crate::kernels::gemm::{check_product, View};
 
 /// The widest right operand taken, one 8x8 map's Winograd tiles or one 4x4 map's positions:
 /// at 64 columns (a 16x16 map) gemm's packed kernels were already 1.4-1.7x faster on the
@@ -23,14 +23,7 @@ pub(crate) fn supports(cols: usize) -> bool {
 /// CPU AVX-512 and `rhs` at most 16 columns ([`supports`]).
 pub(crate) fn narrow_gemm(dst: (&mut [f32], View), lhs: (&[f32], View), rhs: (&[f32], View)) {
     let ((d, dv), (l, lv), (r, rv)) = (dst, lhs, rhs);
-    assert!(
-        dv.rows == lv.rows && lv.cols == rv.rows && rv.cols == dv.cols,
-        "narrow gemm shapes {dv:?} {lv:?} {rv:?}"
-    );
-    assert!(
-        dv.fits(d.len()) && lv.fits(l.len()) && rv.fits(r.len()),
-        "narrow gemm view out of bounds"
-    );
+    check_product("narrow gemm", (d.len(), dv), (l.len(), lv), (r.len(), rv));
     assert!(
         dv.cs == 1 && rv.cs == 1 && rv.cols <= MAX_COLUMNS && is_x86_feature_detected!("avx512f"),
         "narrow gemm: unit column strides and at most {MAX_COLUMNS} columns"
