@@ -83,7 +83,9 @@ pub(crate) fn forward_cpu<T: Elem>(g: &Geom, x: &[T], w: &[T], path: Path) -> Ve
     match path {
         // Small maps: gather_gemm fills its vectors with output channels where gemm would
         // pack an im2col copy of every tap.
-        Path::Explicit if gathers::<T>(g) => T::forward_gathered(g, x, &T::gathered_weight(g, w)),
+        Path::Explicit if gathers::<T>(g) => {
+            T::forward_gathered(g, x, &T::gathered_weight(w, g.c_out))
+        }
         // V's final 4x4 convolution: one output position per image, so each output is the
         // dot product of a weight row with the image's column, which gemm computes on one
         // thread.

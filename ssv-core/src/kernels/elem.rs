@@ -54,8 +54,8 @@ pub(crate) trait Elem: WithDType {
         false
     }
 
-    /// The weight (Cout, Cin kh kw) laid out for [`Elem::forward_gathered`] (transposed).
-    fn gathered_weight(_g: &Geom, _w: &[Self]) -> Vec<Self> {
+    /// The weight (`c_out`, Cin kh kw) laid out for [`Elem::forward_gathered`] (transposed).
+    fn gathered_weight(_w: &[Self], _c_out: usize) -> Vec<Self> {
         unreachable!("no gather_gemm")
     }
 

@@ -43,21 +43,11 @@ impl GatheredConv2d {
             .to_dtype(DType::F32)?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        let g = Geom {
-            batch: 1,
-            c_in,
-            c_out,
-            h: kh,
-            w: kw,
-            kh,
-            kw,
-            pad: padding,
-        };
         if !f32::gathers(c_out) {
             bail!("gathered conv2d: no gathered GEMM for {c_out} output channels on this CPU")
         }
         Ok(Self {
-            wt: Arc::new(f32::gathered_weight(&g, &w)),
+            wt: Arc::new(f32::gathered_weight(&w, c_out)),
             dims: [c_out, c_in, kh, kw],
             padding,
         })

@@ -53,8 +53,8 @@ impl Elem for f32 {
         gather_gemm::supports(c_out)
     }
 
-    fn gathered_weight(g: &Geom, w: &[f32]) -> Vec<f32> {
-        gather_gemm::transposed(w, g.c_out, g.c_in * g.taps(), 1.)
+    fn gathered_weight(w: &[f32], c_out: usize) -> Vec<f32> {
+        gather_gemm::transposed(w, c_out, w.len() / c_out, 1.)
     }
 
     fn forward_gathered(g: &Geom, x: &[f32], wt: &[f32]) -> Vec<f32> {
