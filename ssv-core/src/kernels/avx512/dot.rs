@@ -4,16 +4,16 @@
 
 use std::arch::x86_64::*;
 
-/// Whether [`dot`] runs on this CPU.
-pub(crate) fn supports() -> bool {
-    is_x86_feature_detected!("avx512f")
-}
+use crate::kernels::elem::portable_dot;
 
-/// `sum_i a[i] b[i]` over the shorter of the two; the CPU must support AVX-512F ([`supports`]).
+/// `sum_i a[i] b[i]` over the shorter of the two: on AVX-512 where the CPU has it, else the
+/// portable loop.
 pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
-    assert!(supports(), "dot: AVX-512F needed");
+    if !is_x86_feature_detected!("avx512f") {
+        return portable_dot(a, b);
+    }
     let n = a.len().min(b.len());
-    // SAFETY: AVX-512F is present (asserted); both pointers are valid for n floats.
+    // SAFETY: AVX-512F is present (checked above); both pointers are valid for n floats.
     unsafe { dot_n(a.as_ptr(), b.as_ptr(), n) }
 }
 
@@ -53,12 +53,9 @@ mod tests {
     use crate::test_support::values;
 
     /// Against f64 sums, at lengths that exercise the 64-wide loop, the 16-wide tail and a
-    /// partial vector (and none of them).
+    /// partial vector (and none of them); on a CPU without AVX-512, the portable loop's.
     #[test]
     fn dots_match_f64_sums() {
-        if !supports() {
-            return;
-        }
         for n in [0, 1, 15, 16, 17, 63, 64, 65, 100, 4096, 4097] {
             let a: Vec<f32> = values(n, 1).into_iter().map(|v| v as f32).collect();
             let b: Vec<f32> = values(n + 3, 2).into_iter().map(|v| v as f32).collect();

@@ -9,7 +9,7 @@ pub(crate) mod gather_gemm;
 mod gathered;
 pub(crate) mod narrow_gemm;
 
-use super::elem::{portable_dot, Elem};
+use super::elem::Elem;
 use super::gemm::View;
 use super::geom::Geom;
 
@@ -35,10 +35,7 @@ impl Elem for f32 {
     }
 
     fn dot(a: &[f32], b: &[f32]) -> f32 {
-        match dot::supports() {
-            true => dot::dot(a, b),
-            false => portable_dot(a, b),
-        }
+        dot::dot(a, b)
     }
 
     fn multiplies_narrow(cols: usize) -> bool {
